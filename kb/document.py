@@ -1,0 +1,273 @@
+"""The knowledge-base document: the JSON a person edits, the CLI's --kb file, the REST body.
+
+Validated once, here, with messages that name the field and the reason; then compiled to the
+immutable `RuleTable` that the simulation reads. Rows run over ascending distance e_l and
+columns over ascending heading error |e_a|: ``rules[row][col]``.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import numpy as np
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+)
+
+from kb.table import RuleTable
+
+MAX_GAIN = 100.0
+"""No rule of a tracking PID needs a larger gain; a larger one is a typo."""
+MAX_DISTANCE_M = 1000.0
+MAX_THRESHOLDS = 16
+MAX_NAME = 100
+
+GainValue = Annotated[float, Field(ge=0.0, le=MAX_GAIN, allow_inf_nan=False)]
+Boundary = Literal["below", "above"]
+GainPath = Literal["angular.kp", "angular.ki", "angular.kd", "linear.kp", "linear.ki", "linear.kd"]
+
+
+class Gains(BaseModel):
+    """One PID channel's gains. Angular: rad/s per rad of e_a; linear: m/s per m of e_l
+    (both in command units, scaled by the driver's command scale)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+    kp: GainValue
+    ki: GainValue
+    kd: GainValue
+
+
+class Rule(BaseModel):
+    """One cell of the table: the gains of both channels while the errors lie in the cell."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+    name: Annotated[str, Field(min_length=1, max_length=64)] | None = None
+    angular: Gains
+    linear: Gains
+    inferred: list[GainPath] = Field(
+        default_factory=list,
+        description="Gains of this cell that are reconstructed rather than read in the source.",
+    )
+
+
+def _check_thresholds(values: list[float], low: float, high: float, unit: str) -> list[float]:
+    if len(values) > MAX_THRESHOLDS:
+        raise ValueError(f"at most {MAX_THRESHOLDS} thresholds (got {len(values)})")
+    for i, v in enumerate(values):
+        if not (low < v < high) and not (high == MAX_DISTANCE_M and v == high):
+            raise ValueError(f"threshold {i} is {v:g} {unit}, outside ({low:g}, {high:g}) {unit}")
+        if i and v <= values[i - 1]:
+            raise ValueError(
+                f"thresholds must be strictly increasing: threshold {i} ({v:g} {unit}) "
+                f"is not above threshold {i - 1} ({values[i - 1]:g} {unit})"
+            )
+    return values
+
+
+class KnowledgeBaseDocument(BaseModel):
+    """A knowledge base: thresholds on e_l and |e_a|, which side each boundary belongs to,
+    and the rule table ``rules[row][col]`` (rows: ascending e_l; columns: ascending |e_a|)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+
+    schema_version: Literal[1] = 1
+    name: Annotated[str, Field(min_length=1, max_length=MAX_NAME)]
+    description: Annotated[str, Field(max_length=4000)] = ""
+    distance_thresholds_m: list[float] = Field(
+        description="Ascending thresholds on e_l in metres; n thresholds make n + 1 rows."
+    )
+    distance_boundaries: list[Boundary] = Field(
+        description="For each distance threshold, whether e_l equal to it belongs to the row "
+        "'below' or 'above' it."
+    )
+    angle_thresholds_deg: list[float] = Field(
+        description="Ascending thresholds on |e_a| in degrees, in (0, 180); n make n + 1 columns."
+    )
+    angle_boundaries: list[Boundary] = Field(
+        description="For each angle threshold, whether |e_a| equal to it belongs to the column "
+        "'below' or 'above' it."
+    )
+    rules: list[list[Rule]] = Field(description="rules[row][col]; rows by e_l, columns by |e_a|.")
+    notes: Annotated[str, Field(max_length=8000)] = ""
+
+    @field_validator("name")
+    @classmethod
+    def _name_not_blank(cls, v: str) -> str:
+        if not v.strip():
+            raise ValueError("must not be blank")
+        return v
+
+    @field_validator("distance_thresholds_m")
+    @classmethod
+    def _distance_thresholds(cls, v: list[float]) -> list[float]:
+        return _check_thresholds(v, 0.0, MAX_DISTANCE_M, "m")
+
+    @field_validator("angle_thresholds_deg")
+    @classmethod
+    def _angle_thresholds(cls, v: list[float]) -> list[float]:
+        return _check_thresholds(v, 0.0, 180.0, "deg")
+
+    @field_validator("distance_boundaries", "angle_boundaries")
+    @classmethod
+    def _one_side_per_threshold(cls, v: list[str], info: ValidationInfo) -> list[str]:
+        key = (
+            "distance_thresholds_m"
+            if info.field_name == "distance_boundaries"
+            else ("angle_thresholds_deg")
+        )
+        thresholds = info.data.get(key)
+        if thresholds is not None and len(v) != len(thresholds):
+            raise ValueError(
+                f"needs one entry per threshold of {key}: {len(thresholds)} expected, got {len(v)}"
+            )
+        return v
+
+    @field_validator("rules")
+    @classmethod
+    def _shape_matches_thresholds(
+        cls, v: list[list[Rule]], info: ValidationInfo
+    ) -> list[list[Rule]]:
+        d = info.data.get("distance_thresholds_m")
+        a = info.data.get("angle_thresholds_deg")
+        if d is None or a is None:
+            return v  # the thresholds' own error is reported
+        rows, cols = len(d) + 1, len(a) + 1
+        if len(v) != rows:
+            raise ValueError(
+                f"has {len(v)} rows, but {len(d)} distance thresholds make {rows} rows"
+            )
+        for i, row in enumerate(v):
+            if len(row) != cols:
+                raise ValueError(
+                    f"row {i} has {len(row)} rules, but {len(a)} angle thresholds make "
+                    f"{cols} columns"
+                )
+        return v
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return len(self.rules), len(self.rules[0])
+
+    def rule_name(self, row: int, col: int) -> str:
+        return self.rules[row][col].name or f"d{row}a{col}"
+
+    def to_table(self) -> RuleTable:
+        """Compile to the immutable arrays the simulation and the inference engine read."""
+        gains = np.array(
+            [
+                [
+                    [
+                        r.angular.kp,
+                        r.angular.ki,
+                        r.angular.kd,
+                        r.linear.kp,
+                        r.linear.ki,
+                        r.linear.kd,
+                    ]
+                    for r in row
+                ]
+                for row in self.rules
+            ],
+            dtype=np.float64,
+        )
+        rows, cols = self.shape
+        return RuleTable(
+            distance_thresholds_m=np.array(self.distance_thresholds_m, dtype=np.float64),
+            distance_above=np.array(
+                [b == "above" for b in self.distance_boundaries], dtype=np.bool_
+            ),
+            angle_thresholds_rad=np.radians(np.array(self.angle_thresholds_deg, dtype=np.float64)),
+            angle_above=np.array([b == "above" for b in self.angle_boundaries], dtype=np.bool_),
+            gains=gains,
+            rule_names=tuple(self.rule_name(i, j) for i in range(rows) for j in range(cols)),
+        )
+
+
+class KnowledgeBaseError(ValueError):
+    """A knowledge-base file or body that cannot be used; `problems` are 'where: why' lines."""
+
+    def __init__(self, source: str, problems: list[str]) -> None:
+        self.source = source
+        self.problems = problems
+        super().__init__(f"{source}: " + "; ".join(problems))
+
+
+def error_location(loc: tuple[int | str, ...]) -> str:
+    """('rules', 2, 1, 'angular', 'kp') -> 'rules[2][1].angular.kp'."""
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        else:
+            out += ("." if out else "") + str(part)
+    return out or "(document)"
+
+
+def describe_validation_error(exc: ValidationError) -> list[str]:
+    """One 'field: reason' line per problem, without echoing the whole input."""
+    lines = []
+    for err in exc.errors(include_url=False, include_input=False):
+        msg = str(err["msg"]).removeprefix("Value error, ")
+        lines.append(f"{error_location(tuple(err['loc']))}: {msg}")
+    return lines
+
+
+def _reject_constant(name: str) -> float:
+    raise ValueError(f"{name} is not a number a knowledge base accepts")
+
+
+def parse_document(text: str, source: str = "knowledge base") -> KnowledgeBaseDocument:
+    """Parse and validate a JSON document; raise KnowledgeBaseError naming what is wrong."""
+    try:
+        data: Any = json.loads(text, parse_constant=_reject_constant)
+    except json.JSONDecodeError as exc:
+        raise KnowledgeBaseError(
+            source, [f"line {exc.lineno}, column {exc.colno}: not valid JSON ({exc.msg})"]
+        ) from None
+    except ValueError as exc:
+        raise KnowledgeBaseError(source, [str(exc)]) from None
+    return validate_document(data, source)
+
+
+def validate_document(data: Any, source: str = "knowledge base") -> KnowledgeBaseDocument:
+    if not isinstance(data, dict):
+        raise KnowledgeBaseError(source, ["(document): must be a JSON object"])
+    try:
+        return KnowledgeBaseDocument.model_validate(data)
+    except ValidationError as exc:
+        raise KnowledgeBaseError(source, describe_validation_error(exc)) from None
+
+
+def load_document(path: str | Path) -> KnowledgeBaseDocument:
+    """Read a knowledge-base JSON file (as the CLI's --kb and the export write it)."""
+    p = Path(path)
+    try:
+        raw = p.read_bytes()
+    except OSError as exc:
+        raise KnowledgeBaseError(str(p), [f"cannot read: {exc.strerror}"]) from None
+    if not raw.strip():
+        raise KnowledgeBaseError(str(p), ["the file is empty"])
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError:
+        raise KnowledgeBaseError(str(p), ["not UTF-8 text (is it a JSON file?)"]) from None
+    return parse_document(text, str(p))
+
+
+DEFAULT_PATH = Path(__file__).with_name("data") / "table1.json"
+
+
+def default_document() -> KnowledgeBaseDocument:
+    """Table 1 of the paper as reconstructed in SPEC §4 (inferred cells are marked)."""
+    return load_document(DEFAULT_PATH)
+
+
+def dump_document(doc: KnowledgeBaseDocument) -> str:
+    return json.dumps(doc.model_dump(mode="json"), indent=2) + "\n"
