@@ -1,5 +1,32 @@
-"""Start the web app with uvicorn (filled in by the knowledge-base library)."""
+"""`expertpid serve`: the web app under uvicorn."""
+
+from __future__ import annotations
+
+import sys
+
+import uvicorn
+
+from app.main import create_app
+from app.settings import Settings
+from kb.store import StoreError, normalize_db_url
 
 
 def serve(host: str | None = None, port: int | None = None, db_url: str | None = None) -> int:
-    raise NotImplementedError("the web app comes with the knowledge-base library")
+    """Serve until interrupted; flags given here override the EXPERTPID_* settings."""
+    overrides = {
+        k: v for k, v in {"host": host, "port": port, "db_url": db_url}.items() if v is not None
+    }
+    settings = Settings(**overrides)  # type: ignore[arg-type]
+    try:
+        normalize_db_url(settings.database_url())
+    except StoreError as exc:
+        print(f"expertpid: error: {exc}", file=sys.stderr)
+        return 2
+    app = create_app(settings)
+    config = uvicorn.Config(
+        app, host=settings.host, port=settings.port, log_level=settings.log_level.lower()
+    )
+    server = uvicorn.Server(config)
+    server.run()
+    # uvicorn leaves started False when the lifespan (opening the database) failed.
+    return 0 if server.started else 1

@@ -1,0 +1,147 @@
+"""Every rejection as one JSON shape, ``{"detail": str, "problems": ["where: why", ...]}``.
+
+FastAPI's own 422 handler echoes the rejected input, and fails on NaN or infinity (which JSON
+cannot carry): the handler here names each field and the reason and never echoes input.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from pydantic import BaseModel, Field
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from kb.document import KnowledgeBaseError, error_location
+from kb.store import (
+    NotFound,
+    PreconditionFailed,
+    PreconditionRequired,
+    StoreError,
+    StoreUnavailable,
+    VersionConflict,
+)
+
+log = logging.getLogger("expertpid.api")
+
+
+class Problem(BaseModel):
+    """Why a request was rejected."""
+
+    detail: str = Field(description="one line for a person")
+    problems: list[str] = Field(description="one 'field: reason' entry per problem")
+
+
+class ApiError(Exception):
+    """A rejection raised by an endpoint: status, and the problems as 'field: reason'."""
+
+    def __init__(
+        self, status: int, problems: Sequence[str], headers: dict[str, str] | None = None
+    ) -> None:
+        self.status = status
+        self.problems = list(problems)
+        self.headers = headers
+        super().__init__("; ".join(self.problems))
+
+
+def problem_response(
+    status: int, problems: Sequence[str], headers: dict[str, str] | None = None
+) -> JSONResponse:
+    problems = list(problems) or ["(request): rejected"]
+    return JSONResponse(
+        {"detail": "; ".join(problems), "problems": problems}, status_code=status, headers=headers
+    )
+
+
+_SOURCES = {"query": "query parameter", "header": "header", "path": "path parameter"}
+
+
+def describe_request_errors(errors: Sequence[Any]) -> tuple[int, list[str]]:
+    """FastAPI's validation errors as 'field: reason' lines, and the status they deserve
+    (400 for a body that is not JSON at all, 422 otherwise). Never includes the input."""
+    status = 422
+    lines = []
+    for err in errors:
+        loc = tuple(err.get("loc", ()))
+        kind = err.get("type", "")
+        msg = str(err.get("msg", "invalid")).removeprefix("Value error, ")
+        source, rest = (loc[0], loc[1:]) if loc else ("body", ())
+        if kind == "json_invalid":
+            status = 400
+            reason = err.get("ctx", {}).get("error", "JSON decode error")
+            where = f" at character {rest[0]}" if rest and isinstance(rest[0], int) else ""
+            lines.append(f"(body): not valid JSON{where} ({reason})")
+            continue
+        if source == "body":
+            if not rest and kind == "missing":
+                lines.append("(body): a JSON document is required")
+                continue
+            if not rest and kind in ("model_attributes_type", "dict_type", "model_type"):
+                lines.append("(body): must be a JSON object (Content-Type: application/json)")
+                continue
+            lines.append(f"{error_location(tuple(rest))}: {msg}")
+        else:
+            name = error_location(tuple(rest))
+            lines.append(f"{name} ({_SOURCES.get(str(source), str(source))}): {msg}")
+    return status, lines
+
+
+_STORE_STATUS: list[tuple[type[StoreError], int]] = [
+    (NotFound, 404),
+    (PreconditionRequired, 428),
+    (PreconditionFailed, 412),
+    (VersionConflict, 409),
+    (StoreUnavailable, 503),
+]
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    @app.exception_handler(RequestValidationError)
+    async def _validation(_request: Request, exc: RequestValidationError) -> JSONResponse:
+        status, lines = describe_request_errors(exc.errors())
+        return problem_response(status, lines)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(_request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        detail = exc.detail if isinstance(exc.detail, str) else "rejected"
+        if exc.status_code == 400 and detail == "There was an error parsing the body":
+            detail = "(body): cannot be parsed as JSON (too deeply nested, or not UTF-8)"
+        elif ":" not in detail:
+            detail = f"(request): {detail}"
+        return problem_response(exc.status_code, [detail], dict(exc.headers or {}))
+
+    @app.exception_handler(ApiError)
+    async def _api(_request: Request, exc: ApiError) -> JSONResponse:
+        return problem_response(exc.status, exc.problems, exc.headers)
+
+    @app.exception_handler(KnowledgeBaseError)
+    async def _kb(_request: Request, exc: KnowledgeBaseError) -> JSONResponse:
+        return problem_response(422, exc.problems)
+
+    @app.exception_handler(StoreError)
+    async def _store(_request: Request, exc: StoreError) -> JSONResponse:
+        status = next((s for cls, s in _STORE_STATUS if isinstance(exc, cls)), 400)
+        headers = {"Retry-After": "1"} if status == 503 else None
+        return problem_response(status, [str(exc)], headers)
+
+
+# Declared on every route, so the OpenAPI schema lists each status a client can meet.
+COMMON_RESPONSES: dict[int | str, dict[str, Any]] = {
+    400: {"model": Problem, "description": "Malformed request (e.g. a body that is not JSON)"},
+    422: {"model": Problem, "description": "A field is invalid: the problems name it and why"},
+    503: {"model": Problem, "description": "The database did not answer"},
+}
+NOT_FOUND: dict[int | str, dict[str, Any]] = {
+    404: {"model": Problem, "description": "No such knowledge base or version"},
+}
+BODY_RESPONSES: dict[int | str, dict[str, Any]] = {
+    413: {"model": Problem, "description": "The body is larger than the limit"},
+}
+PRECONDITION_RESPONSES: dict[int | str, dict[str, Any]] = {
+    412: {"model": Problem, "description": "If-Match is stale: the resource changed since"},
+    428: {"model": Problem, "description": "If-Match is required for this write"},
+}

@@ -1,0 +1,54 @@
+"""The web app: `create_app(settings)` builds it; its lifespan opens the knowledge-base store
+(migrating the schema, seeding the default knowledge base once) and closes it."""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from anyio import to_thread
+from fastapi import FastAPI
+
+from app.api import health, kbs
+from app.errors import install_error_handlers
+from app.middleware import BodySizeLimit
+from app.settings import Settings
+from kb.store import KnowledgeBaseStore
+
+DESCRIPTION = """\
+The knowledge-base library of the expert-PID tracking lab. A knowledge base is the JSON
+document that `expertpid run --kb` reads; every accepted write is a new version, any version
+can be read and restored. Writes to an existing knowledge base need `If-Match` with the ETag
+of the version they are based on: 428 without it, 412 when someone wrote in between.
+Rejections are `{"detail": ..., "problems": ["field: reason", ...]}`.
+"""
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or Settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        store = KnowledgeBaseStore(
+            settings.database_url(), busy_timeout_s=settings.db_busy_timeout_s
+        )
+        try:
+            await to_thread.run_sync(store.migrate)
+            app.state.store = store
+            yield
+        finally:
+            store.close()
+
+    app = FastAPI(
+        title="expert-PID tracking lab",
+        version="0.1.0",
+        description=DESCRIPTION,
+        lifespan=lifespan,
+        separate_input_output_schemas=False,
+    )
+    app.state.settings = settings
+    install_error_handlers(app)
+    app.include_router(health.router)
+    app.include_router(kbs.router)
+    app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
+    return app

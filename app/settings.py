@@ -1,0 +1,42 @@
+"""The web app's settings: environment variables under one prefix, read once, passed in.
+
+Every field can be set as ``EXPERTPID_<FIELD>`` (e.g. ``EXPERTPID_DB_URL``) or in a ``.env``
+file in the working directory; ``expertpid serve`` flags override them.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+ENV_PREFIX = "EXPERTPID_"
+DB_FILE_NAME = "expertpid.db"
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix=ENV_PREFIX, env_file=".env", extra="ignore")
+
+    host: str = Field("127.0.0.1", description="interface `expertpid serve` binds")
+    port: int = Field(8000, ge=0, le=65535, description="port (0: any free port)")
+    data_dir: Path = Field(
+        Path("data"), description="where the embedded SQLite database lives; created on start"
+    )
+    db_url: str | None = Field(
+        None,
+        description="database URL in SQLAlchemy form (sqlite:////abs.db, sqlite:///rel.db, "
+        "postgresql://user@host/db); default: SQLite file data_dir/expertpid.db",
+    )
+    max_body_bytes: int = Field(
+        1_048_576, ge=1024, description="largest request body accepted (413 above it)"
+    )
+    db_busy_timeout_s: float = Field(
+        10.0, gt=0, description="how long a write waits for another writer's lock (SQLite)"
+    )
+    log_level: str = Field("info", description="uvicorn's log level")
+
+    def database_url(self) -> str:
+        if self.db_url:
+            return self.db_url
+        return f"sqlite:///{(self.data_dir / DB_FILE_NAME).expanduser().resolve()}"
