@@ -27,8 +27,8 @@ class KnowledgeBaseWrite(KnowledgeBaseDocument):
     id: str | None = Field(None, description="read-only; must match the path if sent")
     version: int | None = Field(None, description="read-only; ignored")
     is_default: bool | None = Field(None, description="read-only; ignored")
-    created_at: datetime | None = Field(None, description="read-only; ignored")
-    updated_at: datetime | None = Field(None, description="read-only; ignored")
+    created_at: str | None = Field(None, description="read-only; ignored")
+    updated_at: str | None = Field(None, description="read-only; ignored")
 
     def document(self) -> KnowledgeBaseDocument:
         return KnowledgeBaseDocument.model_validate(self.model_dump(exclude=set(READ_ONLY_FIELDS)))

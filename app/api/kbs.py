@@ -8,7 +8,8 @@ import math
 from typing import Annotated, Any
 
 from anyio import to_thread
-from fastapi import APIRouter, Body, Path, Query, Request, Response
+from fastapi import APIRouter, Body, Depends, Path, Query, Request, Response
+from pydantic import ValidationError
 
 from app.api.deps import Precondition, Store, quote_etag
 from app.errors import (
@@ -35,7 +36,12 @@ from app.schemas import (
     VersionSummary,
     table1_example,
 )
-from kb.document import KnowledgeBaseDocument, dump_document, validate_document
+from kb.document import (
+    KnowledgeBaseDocument,
+    KnowledgeBaseError,
+    describe_validation_error,
+    dump_document,
+)
 from kb.inference import infer, wrap_angle
 from kb.store import DEFAULT_KB_ID, StoredKnowledgeBase, VersionInfo
 
@@ -115,6 +121,35 @@ def _version_summary(v: VersionInfo) -> VersionSummary:
 def _created(response: Response, request: Request, kb: StoredKnowledgeBase) -> KnowledgeBaseRead:
     response.headers["Location"] = str(request.url_for("get_kb", kb_id=kb.id).path)
     return _with_etag(response, kb)
+
+
+def strict_document(data: Any, source: str) -> KnowledgeBaseDocument:
+    """Validate without type coercion: "0.3" is not a gain, 1 is not "1" (the OpenAPI schema
+    says number, and a client sending a string has a bug worth hearing about)."""
+    if not isinstance(data, dict):
+        raise ApiError(422, ["(body): must be a JSON object"])
+    try:
+        return KnowledgeBaseDocument.model_validate(data, strict=True)
+    except ValidationError as exc:
+        raise KnowledgeBaseError(source, describe_validation_error(exc)) from None
+
+
+async def _strict_body(request: Request) -> KnowledgeBaseWrite | None:
+    """The POST/PUT body validated strictly. FastAPI's own (lax) validation of the body
+    parameter reports a body that is not JSON; this one catches what lax validation lets by."""
+    try:
+        data = await request.json()
+    except Exception:
+        return None
+    if not isinstance(data, dict):
+        return None
+    try:
+        return KnowledgeBaseWrite.model_validate(data, strict=True)
+    except ValidationError as exc:
+        raise KnowledgeBaseError("body", describe_validation_error(exc)) from None
+
+
+StrictBody = Annotated[KnowledgeBaseWrite | None, Depends(_strict_body)]
 
 
 def _check_read_only(data: dict[str, Any], kb_id: str | None) -> None:
@@ -202,11 +237,11 @@ def list_kbs(store: Store) -> KnowledgeBaseList:
     responses={201: {"headers": {**ETAG_HEADER, **LOCATION_HEADER}}, **BODY_RESPONSES},
 )
 def create_kb(
-    body: DocumentBody, store: Store, request: Request, response: Response
+    body: DocumentBody, strict: StrictBody, store: Store, request: Request, response: Response
 ) -> KnowledgeBaseRead:
     """The body is a knowledge-base document; read-only fields (as GET returns them) are
     ignored, so GET's output can be posted to copy a knowledge base."""
-    kb = store.create(body.document())
+    kb = store.create((strict or body).document())
     return _created(response, request, kb)
 
 
@@ -221,7 +256,7 @@ async def import_kb(store: Store, request: Request, response: Response) -> Knowl
     """The body is the file's bytes, exactly as `GET /api/kbs/{id}/export` wrote them or
     as the CLI's --kb reads them (any Content-Type). Creates a new knowledge base."""
     data = _parse_json_body(await request.body())
-    doc = validate_document(data, "import")
+    doc = strict_document(data, "import")
     kb = await to_thread.run_sync(lambda: store.create(doc, action="import"))
     return _created(response, request, kb)
 
@@ -274,8 +309,14 @@ def get_kb(kb_id: KbId, store: Store, response: Response) -> KnowledgeBaseRead:
     },
 )
 def replace_kb(
-    kb_id: KbId, body: DocumentBody, store: Store, if_match: Precondition, response: Response
+    kb_id: KbId,
+    body: DocumentBody,
+    strict: StrictBody,
+    store: Store,
+    if_match: Precondition,
+    response: Response,
 ) -> KnowledgeBaseRead:
+    body = strict or body
     _check_read_only(body.model_dump(include={"id"}), kb_id)
     kb = store.replace(kb_id, body.document(), if_match)
     return _with_etag(response, kb)
@@ -315,7 +356,7 @@ async def patch_kb(
     patch = {k: v for k, v in patch.items() if k not in READ_ONLY_FIELDS}
 
     def apply(current: KnowledgeBaseDocument) -> KnowledgeBaseDocument:
-        return validate_document(merge_patch(current.model_dump(mode="json"), patch), "patch")
+        return strict_document(merge_patch(current.model_dump(mode="json"), patch), "patch")
 
     kb = await to_thread.run_sync(lambda: store.update(kb_id, apply, if_match, "patch"))
     return _with_etag(response, kb)

@@ -1,0 +1,63 @@
+"""Schema-based fuzzing of the whole REST API with schemathesis: for generated requests,
+valid and invalid, no 5xx and every response (status, headers, body) as the OpenAPI schema
+declares it. Deterministic (derandomized) and bounded by max_examples."""
+
+from __future__ import annotations
+
+import tempfile
+from collections import Counter
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import schemathesis
+from hypothesis import HealthCheck, settings
+from schemathesis.config import SchemathesisConfig
+
+from app.main import create_app
+from app.settings import Settings
+
+MAX_EXAMPLES = 40
+
+_tmp = tempfile.TemporaryDirectory(prefix="expertpid-fuzz-")
+app = create_app(Settings(db_url=f"sqlite:///{Path(_tmp.name) / 'fuzz.db'}"))
+# A request the schema allows may still be refused for reasons JSON Schema cannot state: the
+# knowledge base's cross-field rules (thresholds ascending, table shape = thresholds, smoothing
+# bands that fit), a stale If-Match (412) or one missing (428), an id that does not exist.
+# Those statuses count as an acceptable answer to schema-valid data; everything else
+# (400, 405, 413, 415, any 5xx) does not.
+config = SchemathesisConfig.from_dict(
+    {
+        "checks": {
+            "positive_data_acceptance": {
+                "expected-statuses": ["2xx", "404", "409", "412", "422", "428"]
+            }
+        }
+    }
+)
+schema = schemathesis.openapi.from_asgi("/openapi.json", app, config=config)
+
+CASES: Counter[str] = Counter()
+STATUSES: Counter[int] = Counter()
+
+
+@pytest.fixture(scope="module", autouse=True)
+def report() -> Iterator[None]:
+    yield
+    print(
+        f"\nschemathesis: {sum(CASES.values())} cases over {len(CASES)} operations; "
+        f"statuses {dict(sorted(STATUSES.items()))}"
+    )
+
+
+@schema.parametrize()
+@settings(
+    max_examples=MAX_EXAMPLES,
+    deadline=None,
+    derandomize=True,
+    suppress_health_check=list(HealthCheck),
+)
+def test_api_conforms_to_its_schema(case: schemathesis.Case) -> None:
+    CASES[case.operation.label] += 1
+    response = case.call_and_validate()
+    STATUSES[response.status_code] += 1
