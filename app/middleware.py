@@ -4,6 +4,10 @@ The limit is enforced on the bytes actually received, so a chunked body without
 Content-Length is cut off as soon as it passes the limit; a declared Content-Length above
 it is refused before reading anything. The body is buffered (it is small by construction)
 and replayed to the app, which never sees a request over the limit.
+
+Before answering 413 the rest of a moderately oversized body is read and dropped (up to
+DRAIN_FACTOR times the limit): closing a connection with unread data makes the kernel reset
+it, and the client would lose the answer. Beyond that the connection is simply closed.
 """
 
 from __future__ import annotations
@@ -17,6 +21,8 @@ Message = MutableMapping[str, Any]
 Receive = Callable[[], Awaitable[Message]]
 Send = Callable[[Message], Awaitable[None]]
 ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
+
+DRAIN_FACTOR = 8
 
 
 class BodySizeLimit:
@@ -34,6 +40,8 @@ class BodySizeLimit:
                 await _problem(send, 400, "Content-Length: not a number of bytes")
                 return
             if int(declared) > self.max_bytes:
+                if int(declared) <= DRAIN_FACTOR * self.max_bytes:
+                    await self._drain(receive, 0)
                 await _problem(send, 413, self._too_large(f"declares {int(declared)} bytes"))
                 return
         chunks: list[bytes] = []
@@ -45,6 +53,8 @@ class BodySizeLimit:
             body = message.get("body", b"")
             total += len(body)
             if total > self.max_bytes:
+                if message.get("more_body", False):
+                    await self._drain(receive, total)
                 await _problem(send, 413, self._too_large(f"sent more than {self.max_bytes}"))
                 return
             chunks.append(body)
@@ -64,6 +74,15 @@ class BodySizeLimit:
             return await receive()
 
         await self.app(scope, replay, send)
+
+    async def _drain(self, receive: Receive, received: int) -> None:
+        while received <= DRAIN_FACTOR * self.max_bytes:
+            message = await receive()
+            if message["type"] != "http.request":
+                return
+            received += len(message.get("body", b""))
+            if not message.get("more_body", False):
+                return
 
     def _too_large(self, what: str) -> str:
         return f"request body: too large ({what}; the limit is {self.max_bytes} bytes)"

@@ -64,17 +64,22 @@ class ServerProcess:
     """`expertpid serve --port 0` in a child process. Ready once uvicorn logs the port it
     bound (after the lifespan has migrated the database): read from its stderr, no polling."""
 
-    def __init__(self, db_url: str, cwd: Path) -> None:
+    def __init__(self, db_url: str | None, cwd: Path, env: dict[str, str] | None = None) -> None:
         self.db_url = db_url
         self.cwd = cwd
+        self.extra_env = env or {}
         self.log: list[str] = []
         self.proc: subprocess.Popen[str] | None = None
         self.base_url = ""
 
     def start(self) -> ServerProcess:
         env = {k: v for k, v in os.environ.items() if not k.startswith("EXPERTPID_")}
+        env.update(self.extra_env)
+        args = [sys.executable, "-m", "app.cli", "serve", "--port", "0"]
+        if self.db_url is not None:
+            args += ["--db", self.db_url]
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "app.cli", "serve", "--port", "0", "--db", self.db_url],
+            args,
             cwd=self.cwd,
             env=env,
             stdin=subprocess.DEVNULL,

@@ -1,0 +1,203 @@
+"""The library through a real `expertpid serve` (uvicorn) process on a free port: a round trip
+of CRUD, preconditions, import and export over HTTP; the body limit on a chunked upload; the
+default data directory; and the crash test: SIGKILL during a burst of writes, then every
+acknowledged write is found after a restart on the same database."""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import pytest
+from library_support import ServerProcess, server_factory  # noqa: F401  (fixture)
+
+import kb
+
+pytestmark = pytest.mark.slow
+
+
+def table1() -> dict:
+    return kb.default_document().model_dump(mode="json")
+
+
+def start(servers: list[ServerProcess], db_url: str | None, cwd: Path, **env: str) -> ServerProcess:
+    server = ServerProcess(db_url, cwd, env).start()
+    servers.append(server)
+    return server
+
+
+def test_round_trip_through_a_real_server(
+    server_factory: list[ServerProcess],  # noqa: F811
+    tmp_path: Path,
+) -> None:
+    server = start(server_factory, f"sqlite:///{tmp_path / 'kb.db'}", tmp_path)
+    with httpx.Client(base_url=server.base_url, timeout=30) as c:
+        assert c.get("/api/health").json()["status"] == "ok"
+        got = c.get("/api/kbs/default")
+        body = got.json()
+        body["rules"][0][0]["linear"]["kp"] = 0.2
+        assert c.put("/api/kbs/default", json=body).status_code == 428
+        put = c.put("/api/kbs/default", json=body, headers={"If-Match": got.headers["etag"]})
+        assert put.status_code == 200 and put.json()["version"] == 2
+        stale = c.put("/api/kbs/default", json=body, headers={"If-Match": got.headers["etag"]})
+        assert stale.status_code == 412
+        exported = c.get("/api/kbs/default/export")
+        imported = c.post(
+            "/api/kbs/import",
+            content=exported.content,
+            headers={"content-type": "application/json"},
+        )
+        assert imported.status_code == 201
+        assert c.get(imported.headers["location"] + "/export").content == exported.content
+        restored = c.post(
+            "/api/kbs/default/versions/1/restore", headers={"If-Match": put.headers["etag"]}
+        )
+        assert restored.json()["rules"] == table1()["rules"]
+        gone = c.delete(
+            imported.headers["location"], headers={"If-Match": imported.headers["etag"]}
+        )
+        assert gone.status_code == 204
+        assert [i["id"] for i in c.get("/api/kbs").json()["items"]] == ["default"]
+        bad = c.post(
+            "/api/kbs",
+            content=json.dumps(table1()).replace("0.18", "NaN"),
+            headers={"content-type": "application/json"},
+        )
+        assert bad.status_code == 422 and "Input should be a finite number" in bad.text
+    server.stop()
+
+
+def test_a_chunked_body_over_the_limit_is_refused(
+    server_factory: list[ServerProcess],  # noqa: F811
+    tmp_path: Path,
+) -> None:
+    server = start(
+        server_factory,
+        f"sqlite:///{tmp_path / 'kb.db'}",
+        tmp_path,
+        EXPERTPID_MAX_BODY_BYTES="4096",
+    )
+
+    def chunks() -> Iterator[bytes]:  # an iterator: httpx sends it chunked, no Content-Length
+        yield b'{"name": "big", "notes": "'
+        for _ in range(12):
+            yield b"x" * 1024
+        yield b'"}'
+
+    with httpx.Client(base_url=server.base_url, timeout=30) as c:
+        r = c.post("/api/kbs", content=chunks(), headers={"content-type": "application/json"})
+        assert r.request.headers.get("transfer-encoding") == "chunked"
+        assert "content-length" not in r.request.headers
+        assert r.status_code == 413 and "too large" in r.json()["detail"]
+    with httpx.Client(base_url=server.base_url, timeout=30) as c:
+        declared = c.post("/api/kbs", content=b"x" * 5000)
+        assert declared.status_code == 413
+        assert len(c.get("/api/kbs").json()["items"]) == 1
+    server.stop()
+
+
+def test_the_default_database_is_created_under_the_data_dir(
+    server_factory: list[ServerProcess],  # noqa: F811
+    tmp_path: Path,
+) -> None:
+    server = start(server_factory, None, tmp_path)
+    with httpx.Client(base_url=server.base_url, timeout=30) as c:
+        assert c.get("/api/health").json()["database"] == "sqlite"
+    server.stop()
+    assert (tmp_path / "data" / "expertpid.db").is_file()
+
+
+KILL_RUNS = 3
+WRITERS = 4
+ACKS_BEFORE_KILL = 120
+
+
+def test_sigkill_during_a_burst_of_writes_loses_no_acknowledged_write(
+    server_factory: list[ServerProcess],  # noqa: F811
+    tmp_path: Path,
+) -> None:
+    """Writers PUT new versions as fast as the server takes them; once enough are
+    acknowledged the server is killed with SIGKILL mid-burst. After each restart on the
+    same database, every acknowledged version is there with its ETag and its content."""
+    path = tmp_path / "crash.db"
+    db_url = f"sqlite:///{path}"
+    server = start(server_factory, db_url, tmp_path)
+    acked: dict[str, dict[int, tuple[str, str]]] = {}  # kb id -> version -> (etag, notes)
+    with httpx.Client(base_url=server.base_url, timeout=30) as c:
+        for w in range(WRITERS):
+            r = c.post("/api/kbs", json={**table1(), "name": f"writer {w}", "notes": "0"})
+            assert r.status_code == 201
+            acked[r.json()["id"]] = {1: (r.headers["etag"].strip('"'), "0")}
+    total_acked = sum(len(v) for v in acked.values())
+    interrupted = 0
+
+    for run in range(KILL_RUNS):
+        lock = threading.Condition()
+        count = 0
+
+        def writer(kb_id: str, base_url: str, run: int = run) -> None:
+            nonlocal count
+            versions = acked[kb_id]
+            version = max(versions)
+            etag = versions[version][0]
+            with httpx.Client(base_url=base_url, timeout=30) as c:
+                for i in range(10_000):
+                    notes = f"run {run} write {i}"
+                    try:
+                        r = c.put(
+                            f"/api/kbs/{kb_id}",
+                            json={**table1(), "name": kb_id, "notes": notes},
+                            headers={"If-Match": f'"{etag}"'},
+                        )
+                    except httpx.TransportError:
+                        return  # the server is gone: this write was never acknowledged
+                    assert r.status_code == 200, r.text
+                    version, etag = r.json()["version"], r.headers["etag"].strip('"')
+                    with lock:
+                        versions[version] = (etag, notes)
+                        count += 1
+                        lock.notify_all()
+
+        threads = [
+            threading.Thread(target=writer, args=(kb_id, server.base_url)) for kb_id in acked
+        ]
+        for t in threads:
+            t.start()
+        with lock:
+            assert lock.wait_for(lambda: count >= ACKS_BEFORE_KILL, timeout=120)
+        server.kill()
+        for t in threads:
+            t.join()
+        total_acked += count
+        interrupted += 1
+
+        server = start(server_factory, db_url, tmp_path)
+        with httpx.Client(base_url=server.base_url, timeout=30) as c:
+            for kb_id, versions in acked.items():
+                history = {
+                    v["version"]: v["etag"].strip('"')
+                    for v in c.get(f"/api/kbs/{kb_id}/versions").json()["items"]
+                }
+                lost = [n for n, (etag, _) in versions.items() if history.get(n) != etag]
+                assert lost == [], f"acknowledged versions lost: {lost}"
+                for n, (_, notes) in versions.items():
+                    doc = c.get(f"/api/kbs/{kb_id}/versions/{n}").json()["document"]
+                    assert doc["notes"] == notes
+                current = c.get(f"/api/kbs/{kb_id}")
+                # at most the one write in flight at the kill committed unacknowledged
+                assert max(versions) <= current.json()["version"] <= max(versions) + 1
+                if current.json()["version"] > max(versions):
+                    n = current.json()["version"]
+                    versions[n] = (current.headers["etag"].strip('"'), current.json()["notes"])
+
+    server.stop()
+    with sqlite3.connect(path) as raw:
+        assert raw.execute("PRAGMA integrity_check").fetchone() == ("ok",)
+    print(
+        f"\ncrash test: {interrupted} SIGKILLs, {total_acked} acknowledged writes, 0 lost "
+        f"(every version of {WRITERS} knowledge bases checked)"
+    )
