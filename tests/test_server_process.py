@@ -111,6 +111,63 @@ def test_the_default_database_is_created_under_the_data_dir(
     assert (tmp_path / "data" / "expertpid.db").is_file()
 
 
+class Burst:
+    """One writer thread per knowledge base, each PUTting new versions back to back with the
+    ETag of its last acknowledged one, recording what the server acknowledged."""
+
+    def __init__(
+        self, acked: dict[str, dict[int, tuple[str, str]]], base_url: str, run: int
+    ) -> None:
+        self.acked = acked
+        self.base_url = base_url
+        self.run = run
+        self.count = 0
+        self.lock = threading.Condition()
+        self.errors: list[BaseException] = []
+        self.threads = [threading.Thread(target=self.guarded, args=(k,)) for k in acked]
+
+    def guarded(self, kb_id: str) -> None:
+        try:
+            self.write(kb_id)
+        except BaseException as exc:  # reported by join(), not lost in the thread
+            with self.lock:
+                self.errors.append(exc)
+                self.lock.notify_all()
+
+    def write(self, kb_id: str) -> None:
+        versions = self.acked[kb_id]
+        etag = versions[max(versions)][0]
+        with httpx.Client(base_url=self.base_url, timeout=30) as c:
+            for i in range(100_000):
+                notes = f"run {self.run} write {i}"
+                try:
+                    r = c.put(
+                        f"/api/kbs/{kb_id}",
+                        json={**table1(), "name": kb_id, "notes": notes},
+                        headers={"If-Match": f'"{etag}"'},
+                    )
+                except httpx.TransportError:
+                    return  # the server is gone: this write was never acknowledged
+                assert r.status_code == 200, r.text
+                etag = r.headers["etag"].strip('"')
+                with self.lock:
+                    versions[r.json()["version"]] = (etag, notes)
+                    self.count += 1
+                    self.lock.notify_all()
+
+    def run_until(self, acks: int) -> None:
+        for t in self.threads:
+            t.start()
+        with self.lock:
+            done = self.lock.wait_for(lambda: self.count >= acks or self.errors, timeout=120)
+        assert done and not self.errors, self.errors
+
+    def join(self) -> None:
+        for t in self.threads:
+            t.join()
+        assert not self.errors, self.errors
+
+
 KILL_RUNS = 3
 WRITERS = 4
 ACKS_BEFORE_KILL = 120
@@ -136,43 +193,11 @@ def test_sigkill_during_a_burst_of_writes_loses_no_acknowledged_write(
     interrupted = 0
 
     for run in range(KILL_RUNS):
-        lock = threading.Condition()
-        count = 0
-
-        def writer(kb_id: str, base_url: str, run: int = run) -> None:
-            nonlocal count
-            versions = acked[kb_id]
-            version = max(versions)
-            etag = versions[version][0]
-            with httpx.Client(base_url=base_url, timeout=30) as c:
-                for i in range(10_000):
-                    notes = f"run {run} write {i}"
-                    try:
-                        r = c.put(
-                            f"/api/kbs/{kb_id}",
-                            json={**table1(), "name": kb_id, "notes": notes},
-                            headers={"If-Match": f'"{etag}"'},
-                        )
-                    except httpx.TransportError:
-                        return  # the server is gone: this write was never acknowledged
-                    assert r.status_code == 200, r.text
-                    version, etag = r.json()["version"], r.headers["etag"].strip('"')
-                    with lock:
-                        versions[version] = (etag, notes)
-                        count += 1
-                        lock.notify_all()
-
-        threads = [
-            threading.Thread(target=writer, args=(kb_id, server.base_url)) for kb_id in acked
-        ]
-        for t in threads:
-            t.start()
-        with lock:
-            assert lock.wait_for(lambda: count >= ACKS_BEFORE_KILL, timeout=120)
+        burst = Burst(acked, server.base_url, run)
+        burst.run_until(ACKS_BEFORE_KILL)
         server.kill()
-        for t in threads:
-            t.join()
-        total_acked += count
+        burst.join()
+        total_acked += burst.count
         interrupted += 1
 
         server = start(server_factory, db_url, tmp_path)
