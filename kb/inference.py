@@ -22,6 +22,15 @@ TWO_PI = 2.0 * math.pi
 @njit(cache=True, inline="always")
 def wrap_angle(angle_rad: float) -> float:
     """Wrap an angle to (-pi, pi] (eq. 11's e_a as the rule table and the PID read it)."""
+    # The branches cover every difference of two wrapped angles without the slow fmod.
+    # (numba compiles `and`/`or` into slow branches: the kernel code uses & | and nested ifs.)
+    if angle_rad > math.pi:
+        if angle_rad <= 3.0 * math.pi:
+            return angle_rad - TWO_PI
+    elif angle_rad > -math.pi:
+        return angle_rad
+    elif angle_rad > -3.0 * math.pi:
+        return angle_rad + TWO_PI
     return math.pi - (math.pi - angle_rad) % TWO_PI
 
 
@@ -31,10 +40,7 @@ def interval_index(x: float, thresholds: np.ndarray, above: np.ndarray, n: int) 
     k = 0
     for m in range(n):
         t = thresholds[m]
-        if x > t or (x == t and above[m]):
-            k += 1
-        else:
-            break
+        k += (x > t) | ((x == t) & above[m])
     return k
 
 
@@ -46,7 +52,7 @@ def step_weight(x: float, threshold: float, above: bool, half_width: float) -> f
     so the gains are continuous in the errors with a continuous first derivative.
     """
     if half_width <= 0.0:
-        return 1.0 if (x > threshold or (x == threshold and above)) else 0.0
+        return 1.0 if (x > threshold) | ((x == threshold) & above) else 0.0
     lo = threshold - half_width
     if x <= lo:
         return 0.0
@@ -57,43 +63,41 @@ def step_weight(x: float, threshold: float, above: bool, half_width: float) -> f
 
 
 @njit(cache=True, inline="always")
-def _band_cubic(
-    x: float, thresholds: np.ndarray, n: int, half_width: float, out: np.ndarray, o: int
-) -> None:
-    """Coefficients (a, b, c, d) of the weight cubic of the band that contains x, else zeros.
+def _band(
+    x: float, thresholds: np.ndarray, n: int, hard: int, half_width: float
+) -> tuple[int, int, float, float, float, float, float]:
+    """Where x stands on one axis: (lo, hi, s, a, b, c, d).
 
-    With x0 the band's lower edge and w its width: w(x) = 3((x-x0)/w)^2 - 2((x-x0)/w)^3.
+    Inside the band of threshold m the intervals lo = m and hi = m + 1 share, hi with weight
+    s = w(x) and lo with 1 - s, and (a, b, c, d) are the coefficients of the cubic w(x): with x0
+    the band's lower edge and W its width, w(x) = 3((x-x0)/W)^2 - 2((x-x0)/W)^3, zero slope at
+    both edges. Outside every band lo = hi = the hard match, s = 0 and the cubic is zero.
     """
-    out[o] = 0.0
-    out[o + 1] = 0.0
-    out[o + 2] = 0.0
-    out[o + 3] = 0.0
-    if half_width <= 0.0:
-        return
+    lo = hard
+    hi = hard
+    s = 0.0
+    a = 0.0
+    b = 0.0
+    c = 0.0
+    d = 0.0
     for m in range(n):
         if abs(x - thresholds[m]) < half_width:
+            lo = m
+            hi = m + 1
             x0 = thresholds[m] - half_width
             w = 2.0 * half_width
+            u = (x - x0) / w
+            s = u * u * (3.0 - 2.0 * u)
             w2 = w * w
             w3 = w2 * w
-            out[o] = -2.0 / w3
-            out[o + 1] = 6.0 * x0 / w3 + 3.0 / w2
-            out[o + 2] = -6.0 * x0 * x0 / w3 - 6.0 * x0 / w2
-            out[o + 3] = 2.0 * x0 * x0 * x0 / w3 + 3.0 * x0 * x0 / w2
-            return
+            a = -2.0 / w3
+            b = 6.0 * x0 / w3 + 3.0 / w2
+            c = -6.0 * x0 * x0 / w3 - 6.0 * x0 / w2
+            d = 2.0 * x0 * x0 * x0 / w3 + 3.0 * x0 * x0 / w2
+    return lo, hi, s, a, b, c, d
 
 
 @njit(cache=True, inline="always")
-def _interval_weight(
-    x: float, i: int, thresholds: np.ndarray, above: np.ndarray, n: int, half_width: float
-) -> float:
-    """Weight of interval i: S_i(x) - S_{i+1}(x) with S_0 = 1 and S_{n+1} = 0."""
-    lower = 1.0 if i == 0 else step_weight(x, thresholds[i - 1], above[i - 1], half_width)
-    upper = 0.0 if i == n else step_weight(x, thresholds[i], above[i], half_width)
-    return lower - upper
-
-
-@njit(cache=True)
 def blend_gains(
     e_l: float,
     abs_e_a: float,
@@ -114,34 +118,25 @@ def blend_gains(
     gains: (rows, cols, 6) with rows = n_d + 1 and cols = n_a + 1 in use. The rule is the hard
     match; share is its weight in the blend (1 outside every band). cubic_out[0:4] and [4:8]
     receive the weight cubics in force on the e_l axis (metres) and the |e_a| axis (radians).
+    With zero band widths the blend is exactly the hard match's gains.
     """
     row = interval_index(e_l, d_thr, d_above, n_d)
     col = interval_index(abs_e_a, a_thr, a_above, n_a)
-    n_cols = n_a + 1
+    r0, r1, sr, cubic_out[0], cubic_out[1], cubic_out[2], cubic_out[3] = _band(
+        e_l, d_thr, n_d, row, half_l
+    )
+    c0, c1, sc, cubic_out[4], cubic_out[5], cubic_out[6], cubic_out[7] = _band(
+        abs_e_a, a_thr, n_a, col, half_a
+    )
+    w00 = (1.0 - sr) * (1.0 - sc)
+    w01 = (1.0 - sr) * sc
+    w10 = sr * (1.0 - sc)
+    w11 = sr * sc
     for g in range(6):
-        gains_out[g] = 0.0
-    share = 1.0
-    if half_l <= 0.0 and half_a <= 0.0:
-        for g in range(6):
-            gains_out[g] = gains[row, col, g]
-    else:
-        # Bands do not overlap (validated), so only the neighbours of the hard match can weigh.
-        for i in range(max(row - 1, 0), min(row + 2, n_d + 1)):
-            wr = _interval_weight(e_l, i, d_thr, d_above, n_d, half_l)
-            if wr == 0.0:
-                continue
-            for j in range(max(col - 1, 0), min(col + 2, n_a + 1)):
-                wc = _interval_weight(abs_e_a, j, a_thr, a_above, n_a, half_a)
-                if wc == 0.0:
-                    continue
-                w = wr * wc
-                if i == row and j == col:
-                    share = w
-                for g in range(6):
-                    gains_out[g] += w * gains[i, j, g]
-    _band_cubic(e_l, d_thr, n_d, half_l, cubic_out, 0)
-    _band_cubic(abs_e_a, a_thr, n_a, half_a, cubic_out, 4)
-    return row * n_cols + col, share
+        gains_out[g] = (w00 * gains[r0, c0, g] + w01 * gains[r0, c1, g]
+                        + w10 * gains[r1, c0, g] + w11 * gains[r1, c1, g])  # fmt: skip
+    share = (1.0 - sr if row == r0 else sr) * (1.0 - sc if col == c0 else sc)
+    return row * (n_a + 1) + col, share
 
 
 def check_band_widths(table: RuleTable, distance_band_m: float, angle_band_rad: float) -> None:

@@ -1,0 +1,295 @@
+"""The UAV whose ground projection the UGV tracks: built-in trajectories and recorded ones.
+
+Every target is a pure function of time, evaluated inside the kernel (`target_position`), so a
+batch needs no memory per step. Built-in kinds are analytic; a recorded trajectory (CSV with
+``t,x,y`` and optional ``z``, seconds and metres) is interpolated linearly and held at its last
+point after its end. World frame: x forward of the UGV's default start pose, y to its left.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from numba import njit
+
+from sim.layout import N_TGT
+
+TGT_SEGMENT = 0  # from A towards B at a constant speed from t_start, then hover at B
+TGT_CIRCLE = 1  # constant speed on a circle
+TGT_SINES = 2  # smooth random motion: a sum of sines per axis, bounded
+TGT_TABLE = 3  # recorded trajectory, linear interpolation
+
+MAX_ABS_COORD_M = 1.0e4
+MAX_TIME_S = 1.0e6
+MAX_ROWS = 2_000_000
+
+
+class ScenarioError(ValueError):
+    """A scenario that cannot be used; the message names the file, the line and the problem."""
+
+
+@dataclass(frozen=True, eq=False)
+class TargetSpec:
+    """A target trajectory. `params` are the kind's numbers (see the builders);
+    `table` holds a recorded trajectory as columns (t, x, y, z)."""
+
+    name: str
+    kind: int
+    params: tuple[float, ...] = ()
+    table: np.ndarray | None = field(default=None, repr=False)
+    end_time_s: float | None = None  # recorded trajectories: their last time stamp
+
+    def __post_init__(self) -> None:
+        if len(self.params) > N_TGT:
+            raise ValueError(f"at most {N_TGT} target parameters")
+
+    def position(self, t: float) -> tuple[float, float]:
+        """Ground position (x, y) [m] at time t [s], by the kernel's own function."""
+        tp = np.zeros(N_TGT)
+        tp[: len(self.params)] = self.params
+        tbl = self.table if self.table is not None else np.zeros((1, 4))
+        x, y = target_position(
+            self.kind, tp, np.ascontiguousarray(tbl[:, 0]), np.ascontiguousarray(tbl[:, 1]),
+            np.ascontiguousarray(tbl[:, 2]), 0, len(tbl), float(t),
+        )  # fmt: skip
+        return float(x), float(y)
+
+
+@njit(cache=True, inline="always")
+def target_position(
+    kind: int,
+    tp: np.ndarray,
+    tbl_t: np.ndarray,
+    tbl_x: np.ndarray,
+    tbl_y: np.ndarray,
+    start: int,
+    length: int,
+    t: float,
+) -> tuple[float, float]:
+    """Ground position of the UAV at time t [s]. tp: the kind's parameters (N_TGT,)."""
+    if kind == TGT_SEGMENT:
+        ax, ay, bx, by, speed, t0 = tp[0], tp[1], tp[2], tp[3], tp[4], tp[5]
+        dx = bx - ax
+        dy = by - ay
+        dist = math.sqrt(dx * dx + dy * dy)
+        if t <= t0 or dist == 0.0:
+            return ax, ay
+        s = speed * (t - t0)
+        if s >= dist:
+            return bx, by
+        f = s / dist
+        return ax + f * dx, ay + f * dy
+    if kind == TGT_CIRCLE:
+        ang = tp[4] + tp[3] * t
+        return tp[0] + tp[2] * math.cos(ang), tp[1] + tp[2] * math.sin(ang)
+    if kind == TGT_SINES:
+        x = tp[0]
+        y = tp[1]
+        for k in range(2):
+            a, w, ph = tp[2 + 3 * k], tp[3 + 3 * k], tp[4 + 3 * k]
+            x += a * math.sin(w * t + ph)
+            a, w, ph = tp[8 + 3 * k], tp[9 + 3 * k], tp[10 + 3 * k]
+            y += a * math.sin(w * t + ph)
+        return x, y
+    # TGT_TABLE
+    last = start + length - 1
+    if t <= tbl_t[start]:
+        return tbl_x[start], tbl_y[start]
+    if t >= tbl_t[last]:
+        return tbl_x[last], tbl_y[last]
+    lo = start
+    hi = last
+    while hi - lo > 1:  # tbl_t[lo] < t < tbl_t[hi]
+        mid = (lo + hi) // 2
+        if tbl_t[mid] <= t:
+            lo = mid
+        else:
+            hi = mid
+    f = (t - tbl_t[lo]) / (tbl_t[hi] - tbl_t[lo])
+    return tbl_x[lo] + f * (tbl_x[hi] - tbl_x[lo]), tbl_y[lo] + f * (tbl_y[hi] - tbl_y[lo])
+
+
+# --- built-in scenarios --------------------------------------------------------------------
+
+
+def hover(x_m: float, y_m: float) -> TargetSpec:
+    return TargetSpec("hover", TGT_SEGMENT, (x_m, y_m, x_m, y_m, 0.0, 0.0))
+
+
+def segment(
+    name: str,
+    start: tuple[float, float],
+    end: tuple[float, float],
+    speed_m_s: float,
+    t_start_s: float = 0.0,
+) -> TargetSpec:
+    """Fly from start to end at a constant ground speed from t_start_s, then hover."""
+    if not speed_m_s > 0.0:
+        raise ValueError("speed must be > 0")
+    return TargetSpec(name, TGT_SEGMENT, (*start, *end, speed_m_s, t_start_s))
+
+
+def rear(
+    lead_m: float = 1.0, distance_m: float = 4.0, lateral_m: float = 2.0, speed_m_s: float = 1.0
+) -> TargetSpec:
+    """The paper's key case: the UAV, hovering lead_m ahead of the UGV (at the origin, facing
+    +x), flies at speed_m_s to a point distance_m behind and lateral_m to the left of the UGV
+    and hovers there: against the UGV's non-holonomic constraint. The lateral offset makes the
+    turning direction well defined and keeps the UAV from passing straight over the UGV,
+    where the bearing to it, and so every controller's output, would flip in one period."""
+    return segment("rear", (lead_m, 0.0), (-distance_m, lateral_m), speed_m_s)
+
+
+def line(speed_m_s: float = 0.4, lead_m: float = 1.0, heading_deg: float = 0.0) -> TargetSpec:
+    """Straight flight at a constant speed, starting lead_m ahead of the UGV."""
+    h = math.radians(heading_deg)
+    far = 1.0e6
+    return segment(
+        "line", (lead_m, 0.0), (lead_m + far * math.cos(h), far * math.sin(h)), speed_m_s
+    )
+
+
+def lateral(offset_m: float = 2.0, half_span_m: float = 3.0, speed_m_s: float = 0.5) -> TargetSpec:
+    """The UAV crosses the UGV's path sideways, offset_m ahead, from right to left."""
+    return segment("lateral", (offset_m, -half_span_m), (offset_m, half_span_m), speed_m_s)
+
+
+def circle(radius_m: float = 2.0, speed_m_s: float = 0.4) -> TargetSpec:
+    """Counter-clockwise circle through the origin, tangent to +x there."""
+    if not radius_m > 0.0:
+        raise ValueError("radius must be > 0")
+    return TargetSpec(
+        "circle", TGT_CIRCLE, (0.0, radius_m, radius_m, speed_m_s / radius_m, -math.pi / 2)
+    )
+
+
+def random_motion(seed: int, arena_half_m: float = 3.0, speed_max_m_s: float = 0.5) -> TargetSpec:
+    """Seeded smooth random motion (the paper's Fig. 11 case): per axis a sum of two sines with
+    random frequencies (0.1-0.6 rad/s) and phases, scaled so that the UAV stays within
+    +-arena_half_m of the origin, where it starts, and its ground speed stays below
+    speed_max_m_s."""
+    rng = np.random.default_rng(seed)
+    params: list[float] = [0.0, 0.0]  # centres, shifted below so that it starts at the origin
+    for axis in range(2):
+        amp = rng.uniform(0.5, 1.0, 2)
+        omega = rng.uniform(0.1, 0.6, 2)
+        phase = rng.uniform(-math.pi, math.pi, 2)
+        bound = 2.0 * amp.sum()  # |x - x0| <= 2 sum(A)
+        speed = float((amp * omega).sum())  # |dx/dt| <= sum(A w)
+        f = min(arena_half_m / bound, speed_max_m_s / math.sqrt(2.0) / speed)
+        for k in range(2):
+            params += [float(amp[k] * f), float(omega[k]), float(phase[k])]
+            params[axis] -= float(amp[k] * f * math.sin(phase[k]))
+    return TargetSpec(f"random:{seed}", TGT_SINES, tuple(params))
+
+
+# --- recorded trajectories -----------------------------------------------------------------
+
+
+def _bad(path: str, line_no: int | None, problem: str) -> ScenarioError:
+    where = f"{path}:{line_no}" if line_no is not None else path
+    return ScenarioError(f"{where}: {problem}")
+
+
+def parse_trajectory_csv(text: str, source: str) -> TargetSpec:
+    """Parse a recorded UAV trajectory: a header naming t, x, y (z optional), then rows of
+    finite numbers with strictly increasing t. Raise ScenarioError naming the line."""
+    if not text.strip():
+        raise _bad(source, None, "the file is empty")
+    if "\x00" in text:
+        raise _bad(source, None, "not a CSV file (binary content)")
+    reader = csv.reader(io.StringIO(text))
+    header: list[str] | None = None
+    header_line = 0
+    for row in reader:
+        header_line = reader.line_num
+        if row and any(c.strip() for c in row):
+            header = [c.strip().lower() for c in row]
+            break
+    if header is None:
+        raise _bad(source, None, "the file is empty")
+    missing = [c for c in ("t", "x", "y") if c not in header]
+    if missing:
+        raise _bad(
+            source, header_line,
+            f"header must name the columns t,x,y (z optional); missing {','.join(missing)} "
+            f"in {','.join(header)!r}",
+        )  # fmt: skip
+    cols = {name: header.index(name) for name in ("t", "x", "y", "z") if name in header}
+    rows: list[tuple[float, float, float, float]] = []
+    prev_t = -math.inf
+    for row in reader:
+        line_no = reader.line_num
+        if not row or not any(c.strip() for c in row):
+            continue
+        if len(row) != len(header):
+            raise _bad(source, line_no, f"expected {len(header)} fields, found {len(row)}")
+        values = {}
+        for name, idx in cols.items():
+            cell = row[idx].strip()
+            try:
+                v = float(cell)
+            except ValueError:
+                raise _bad(source, line_no, f"column {name}: {cell!r} is not a number") from None
+            if not math.isfinite(v):
+                raise _bad(source, line_no, f"column {name}: {cell!r} is not finite")
+            limit = MAX_TIME_S if name == "t" else MAX_ABS_COORD_M
+            if abs(v) > limit:
+                unit = "s" if name == "t" else "m"
+                raise _bad(
+                    source, line_no, f"column {name}: {v:g} {unit} is beyond +-{limit:g} {unit}"
+                )
+            values[name] = v
+        t = values["t"]
+        if t <= prev_t:
+            raise _bad(
+                source, line_no, f"time {t:g} s is not after the previous row's {prev_t:g} s"
+            )
+        prev_t = t
+        rows.append((t, values["x"], values["y"], values.get("z", 0.0)))
+        if len(rows) > MAX_ROWS:
+            raise _bad(source, line_no, f"more than {MAX_ROWS} rows")
+    if not rows:
+        raise _bad(source, None, "no data rows after the header")
+    table = np.array(rows, dtype=np.float64)
+    table.setflags(write=False)
+    return TargetSpec(Path(source).name, TGT_TABLE, (), table, end_time_s=float(table[-1, 0]))
+
+
+def load_trajectory_csv(path: str | Path) -> TargetSpec:
+    p = Path(path)
+    try:
+        raw = p.read_bytes()
+    except OSError as exc:
+        raise _bad(str(p), None, f"cannot read: {exc.strerror}") from None
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError:
+        raise _bad(str(p), None, "not a CSV file (not UTF-8 text)") from None
+    return parse_trajectory_csv(text, str(p))
+
+
+BUILTIN = {
+    "rear": lambda seed: rear(),
+    "random": lambda seed: random_motion(seed),
+    "line": lambda seed: line(),
+    "circle": lambda seed: circle(),
+    "lateral": lambda seed: lateral(),
+}
+"""Built-in scenarios by name; each takes the run's seed (only `random` uses it)."""
+
+
+def resolve(name_or_path: str, seed: int = 0) -> TargetSpec:
+    """A built-in scenario by name, or a recorded trajectory from a CSV file."""
+    if name_or_path in BUILTIN:
+        return BUILTIN[name_or_path](seed)
+    if name_or_path.lower().endswith(".csv") or Path(name_or_path).exists():
+        return load_trajectory_csv(name_or_path)
+    raise ScenarioError(
+        f"unknown scenario {name_or_path!r}: use one of {', '.join(BUILTIN)} or a CSV file"
+    )

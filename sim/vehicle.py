@@ -1,0 +1,98 @@
+"""The UGV: a two-wheel differential drive (paper eq. 4 and 5) behind its underlying driver.
+
+The expert PID's commands (u_linear, u_angular) are control amounts. The driver (the paper's
+STM32) scales them into a body twist (`command_scale`), limits it, converts it to wheel-speed set
+points with the wheel radius and track, and holds them with its own wheel-speed loop: a
+first-order lag with a time constant and an acceleration limit, saturating at the wheel-speed
+limit. The wheel speeds then move the body by eq. (5), integrated at the heading's midpoint.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from numba import njit
+
+
+@dataclass(frozen=True)
+class VehicleParams:
+    """A small indoor Raspberry-Pi class robot (SPEC §1). All values are model choices: the
+    paper gives none of them."""
+
+    wheel_radius_m: float = 0.04
+    track_m: float = 0.20  # distance between the drive wheels
+    wheel_speed_max_rad_s: float = 25.0  # 1.0 m/s at the rim
+    wheel_accel_max_rad_s2: float = 50.0  # 2.0 m/s^2 at the rim
+    wheel_tau_s: float = 0.08  # inner wheel-speed loop time constant
+    command_scale: float = 1.0  # m/s per unit of u_linear, rad/s per unit of u_angular
+    speed_max_m_s: float = 0.8  # driver's limit on the linear speed set point
+    turn_rate_max_rad_s: float = 3.0  # driver's limit on the turn-rate set point
+
+    def validate(self) -> None:
+        for name, value in self.__dict__.items():
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"vehicle.{name} must be finite and > 0 (got {value!r})")
+        if self.command_scale > 1000.0:
+            raise ValueError("vehicle.command_scale must be <= 1000")
+
+    @property
+    def linear_limit(self) -> float:
+        """Output limit of the linear PID, in command units: the driver's speed limit."""
+        return self.speed_max_m_s / self.command_scale
+
+    @property
+    def angular_limit(self) -> float:
+        """Output limit of the angular PID, in command units: the driver's turn-rate limit."""
+        return self.turn_rate_max_rad_s / self.command_scale
+
+
+@njit(cache=True, inline="always")
+def wheel_setpoints(
+    u_linear: float,
+    u_angular: float,
+    scale: float,
+    v_max: float,
+    w_max: float,
+    radius: float,
+    track: float,
+    wheel_max: float,
+) -> tuple[float, float]:
+    """Driver: control amounts -> limited twist -> wheel-speed set points (right, left) [rad/s].
+
+    Wheel saturation scales both wheels together, keeping the commanded curvature."""
+    v = min(max(scale * u_linear, -v_max), v_max)
+    w = min(max(scale * u_angular, -w_max), w_max)
+    wr = (v + 0.5 * w * track) / radius
+    wl = (v - 0.5 * w * track) / radius
+    m = max(abs(wr), abs(wl))
+    if m > wheel_max:
+        f = wheel_max / m
+        wr *= f
+        wl *= f
+    return wr, wl
+
+
+@njit(cache=True, inline="always")
+def wheel_loop(w: float, w_set: float, lag: float, max_dw: float) -> float:
+    """One substep of the inner wheel-speed loop: exact first-order lag (lag = 1 - exp(-h/tau)),
+    its change limited by the acceleration limit (max_dw = accel * h)."""
+    dw = (w_set - w) * lag
+    return w + min(max(dw, -max_dw), max_dw)
+
+
+@njit(cache=True, inline="always")
+def move(
+    x: float, y: float, yaw: float, v: float, omega: float, h: float
+) -> tuple[float, float, float]:
+    """Eq. (4): advance the pose by h [s] at body speed v [m/s] and turn rate omega [rad/s],
+    heading taken at the substep's midpoint (second order)."""
+    mid = yaw + 0.5 * omega * h
+    x += v * h * math.cos(mid)
+    y += v * h * math.sin(mid)
+    yaw += omega * h
+    if yaw > math.pi:
+        yaw -= 2.0 * math.pi
+    elif yaw <= -math.pi:
+        yaw += 2.0 * math.pi
+    return x, y, yaw
