@@ -8,7 +8,7 @@ import uvicorn
 
 from app.main import create_app
 from app.settings import Settings
-from kb.store import StoreError, normalize_db_url
+from kb.store import KnowledgeBaseStore, StoreError, normalize_db_url
 
 
 def serve(host: str | None = None, port: int | None = None, db_url: str | None = None) -> int:
@@ -22,6 +22,20 @@ def serve(host: str | None = None, port: int | None = None, db_url: str | None =
     except StoreError as exc:
         print(f"expertpid: error: {exc}", file=sys.stderr)
         return 2
+    # Open and migrate once before serving, so that a database that is down or unreadable is
+    # one clear message rather than a traceback from the lifespan (which then finds the
+    # schema current).
+    try:
+        store = KnowledgeBaseStore(
+            settings.database_url(), busy_timeout_s=settings.db_busy_timeout_s
+        )
+        try:
+            store.migrate()
+        finally:
+            store.close()
+    except StoreError as exc:
+        print(f"expertpid: error: {exc}", file=sys.stderr)
+        return 1
     app = create_app(settings)
     config = uvicorn.Config(
         app, host=settings.host, port=settings.port, log_level=settings.log_level.lower()

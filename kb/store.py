@@ -45,6 +45,7 @@ from sqlalchemy import (
 )
 from sqlalchemy.engine import URL, Connection, make_url
 from sqlalchemy.exc import ArgumentError, DBAPIError, OperationalError
+from sqlalchemy.exc import TimeoutError as PoolTimeout
 from sqlalchemy.pool import StaticPool
 
 from kb.document import (
@@ -268,7 +269,13 @@ class KnowledgeBaseStore:
         if database in ("", ":memory:"):
             kwargs["poolclass"] = StaticPool  # one connection, or each would see its own db
         else:
-            Path(database).expanduser().parent.mkdir(parents=True, exist_ok=True)
+            parent = Path(database).expanduser().parent
+            try:
+                parent.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise StoreUnavailable(
+                    f"cannot create the database's directory {parent}: {exc.strerror}"
+                ) from None
         engine = create_engine(
             self.url,
             connect_args={"timeout": busy_timeout_s, "check_same_thread": False},
@@ -308,6 +315,8 @@ class KnowledgeBaseStore:
                     yield conn
         except OperationalError as exc:
             raise StoreUnavailable(_db_problem(exc)) from exc
+        except PoolTimeout as exc:
+            raise StoreUnavailable("the database did not answer: every connection is busy") from exc
         except DBAPIError as exc:
             if exc.connection_invalidated:
                 raise StoreUnavailable(_db_problem(exc)) from exc

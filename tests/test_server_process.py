@@ -226,3 +226,18 @@ def test_sigkill_during_a_burst_of_writes_loses_no_acknowledged_write(
         f"\ncrash test: {interrupted} SIGKILLs, {total_acked} acknowledged writes, 0 lost "
         f"(every version of {WRITERS} knowledge bases checked)"
     )
+
+
+def test_serve_reports_a_database_it_cannot_use(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    from app.server import serve
+
+    assert serve(db_url="mysql://u@localhost/db") == 2
+    assert "unsupported database 'mysql'" in capsys.readouterr().err
+    assert serve(db_url="postgresql://nobody@127.0.0.1:1/db") == 1  # nothing listens on port 1
+    assert "the database did not answer" in capsys.readouterr().err
+    blocked = tmp_path / "file"
+    blocked.write_text("")
+    assert serve(db_url=f"sqlite:///{blocked / 'sub' / 'kb.db'}") == 1
+    assert "cannot create the database's directory" in capsys.readouterr().err
