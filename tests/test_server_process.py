@@ -13,7 +13,7 @@ from pathlib import Path
 
 import httpx
 import pytest
-from library_support import ServerProcess, server_factory  # noqa: F401  (fixture)
+from library_support import ServerProcess, db_url, server_factory  # noqa: F401  (fixtures)
 
 import kb
 
@@ -24,17 +24,18 @@ def table1() -> dict:
     return kb.default_document().model_dump(mode="json")
 
 
-def start(servers: list[ServerProcess], db_url: str | None, cwd: Path, **env: str) -> ServerProcess:
-    server = ServerProcess(db_url, cwd, env).start()
+def start(servers: list[ServerProcess], url: str | None, cwd: Path, **env: str) -> ServerProcess:
+    server = ServerProcess(url, cwd, env).start()
     servers.append(server)
     return server
 
 
 def test_round_trip_through_a_real_server(
     server_factory: list[ServerProcess],  # noqa: F811
+    db_url: str,  # noqa: F811
     tmp_path: Path,
 ) -> None:
-    server = start(server_factory, f"sqlite:///{tmp_path / 'kb.db'}", tmp_path)
+    server = start(server_factory, db_url, tmp_path)
     with httpx.Client(base_url=server.base_url, timeout=30) as c:
         assert c.get("/api/health").json()["status"] == "ok"
         got = c.get("/api/kbs/default")
@@ -68,6 +69,35 @@ def test_round_trip_through_a_real_server(
             headers={"content-type": "application/json"},
         )
         assert bad.status_code == 422 and "Input should be a finite number" in bad.text
+    server.stop()
+
+
+def test_of_concurrent_writers_with_the_same_etag_exactly_one_wins(
+    server_factory: list[ServerProcess],  # noqa: F811
+    db_url: str,  # noqa: F811
+    tmp_path: Path,
+) -> None:
+    server = start(server_factory, db_url, tmp_path)
+    writers = 8
+    etag = httpx.get(server.base_url + "/api/kbs/default").headers["etag"]
+    ready = threading.Barrier(writers)
+    statuses: list[int] = []
+
+    def write(i: int) -> None:
+        with httpx.Client(base_url=server.base_url, timeout=30) as c:
+            body = {**table1(), "notes": f"writer {i}"}
+            ready.wait()
+            r = c.put("/api/kbs/default", json=body, headers={"If-Match": etag})
+            statuses.append(r.status_code)
+
+    threads = [threading.Thread(target=write, args=(i,)) for i in range(writers)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert sorted(statuses) == [200] + [412] * (writers - 1)
+    history = httpx.get(server.base_url + "/api/kbs/default/versions").json()["items"]
+    assert [v["version"] for v in history] == [1, 2]
     server.stop()
 
 
@@ -181,8 +211,8 @@ def test_sigkill_during_a_burst_of_writes_loses_no_acknowledged_write(
     acknowledged the server is killed with SIGKILL mid-burst. After each restart on the
     same database, every acknowledged version is there with its ETag and its content."""
     path = tmp_path / "crash.db"
-    db_url = f"sqlite:///{path}"
-    server = start(server_factory, db_url, tmp_path)
+    crash_db = f"sqlite:///{path}"
+    server = start(server_factory, crash_db, tmp_path)
     acked: dict[str, dict[int, tuple[str, str]]] = {}  # kb id -> version -> (etag, notes)
     with httpx.Client(base_url=server.base_url, timeout=30) as c:
         for w in range(WRITERS):
@@ -200,7 +230,7 @@ def test_sigkill_during_a_burst_of_writes_loses_no_acknowledged_write(
         total_acked += burst.count
         interrupted += 1
 
-        server = start(server_factory, db_url, tmp_path)
+        server = start(server_factory, crash_db, tmp_path)
         with httpx.Client(base_url=server.base_url, timeout=30) as c:
             for kb_id, versions in acked.items():
                 history = {
