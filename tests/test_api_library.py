@@ -235,3 +235,28 @@ def test_import_rejects_what_the_cli_rejects(client: TestClient) -> None:
         assert 400 <= r.status_code < 500, (raw[:20], r.status_code)
         assert where in r.json()["detail"], r.json()
     assert len(client.get("/api/kbs").json()["items"]) == 1
+
+
+def test_the_openapi_schema_lists_the_whole_api_with_examples(client: TestClient) -> None:
+    spec = client.get("/openapi.json").json()
+    operations = {(method.upper(), path) for path, item in spec["paths"].items() for method in item}
+    assert operations == {
+        ("GET", "/api/health"),
+        ("GET", "/api/kbs"),
+        ("POST", "/api/kbs"),
+        ("POST", "/api/kbs/import"),
+        ("POST", "/api/kbs/default/recreate"),
+        ("GET", "/api/kbs/{kb_id}"),
+        ("PUT", "/api/kbs/{kb_id}"),
+        ("PATCH", "/api/kbs/{kb_id}"),
+        ("DELETE", "/api/kbs/{kb_id}"),
+        ("GET", "/api/kbs/{kb_id}/versions"),
+        ("GET", "/api/kbs/{kb_id}/versions/{n}"),
+        ("POST", "/api/kbs/{kb_id}/versions/{n}/restore"),
+        ("GET", "/api/kbs/{kb_id}/export"),
+        ("GET", "/api/kbs/{kb_id}/infer"),
+    }
+    put = spec["paths"]["/api/kbs/{kb_id}"]["put"]
+    assert {"412", "428", "422", "404"} <= set(put["responses"])
+    write = spec["components"]["schemas"]["KnowledgeBaseWrite"]
+    assert write["examples"][0]["name"] == "Table 1"
