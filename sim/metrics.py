@@ -93,7 +93,9 @@ def finalize(state_row: np.ndarray, dt: float, t0: float = 0.0) -> Metrics:
         time_cost = float(last_out + dt - t0)
     return Metrics(
         average_deviation_m=float(state_row[L.S_SUM_CROSS] / n),
-        overshoot_m=float(state_row[L.S_MAX_OVER]),
+        overshoot_m=float(
+            state_row[L.S_MAX_CROSS] if state_row[L.S_SIDE0] == 2.0 else state_row[L.S_MAX_OVER]
+        ),
         steady_state_deviation_m=float(state_row[L.S_SUM_SS_CROSS] / n_ss) if n_ss else None,
         time_cost_s=time_cost,
         max_control_jump={
@@ -138,7 +140,9 @@ def update(m, t, x, y, tx, ty, u_l, u_a, ul_prev, ua_prev, rule, rule_prev, has_
         side0 = 0.0
         if cross > tol:
             side0 = 1.0 if side > 0.0 else -1.0
-    over = cross if (side0 == 0.0) | (side0 == 2.0) else -side0 * side
+    over = 0.0  # until the UAV moves; finalize() falls back on the peak if it never does
+    if side0 != 2.0:
+        over = cross if side0 == 0.0 else -side0 * side
     dist = math.sqrt(rx * rx + ry * ry)
     if t >= ss_from:
         n_ss += 1.0

@@ -25,7 +25,7 @@ class VehicleParams:
     wheel_speed_max_rad_s: float = 25.0  # 1.0 m/s at the rim
     wheel_accel_max_rad_s2: float = 50.0  # 2.0 m/s^2 at the rim
     wheel_tau_s: float = 0.08  # inner wheel-speed loop time constant
-    command_scale: float = 1.0  # m/s per unit of u_linear, rad/s per unit of u_angular
+    command_scale: float = 4.0  # m/s per unit of u_linear, rad/s per unit of u_angular
     speed_max_m_s: float = 0.8  # driver's limit on the linear speed set point
     turn_rate_max_rad_s: float = 3.0  # driver's limit on the turn-rate set point
 

@@ -1,0 +1,67 @@
+"""A run described in the words of a person: which scenario, which controller, which knobs.
+
+`RunSpec` is what the command line (and later the web app) fills in; `build_case` turns it
+into the `Case` the engine runs. Defaults are the documented defaults of the lab.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+from kb.table import RuleTable
+from sim.controllers import TRADITIONAL_GAINS, Gains6, make_controller
+from sim.engine import DEFAULT_DT_S, Case, NoiseParams
+from sim.metrics import MetricParams
+from sim.target import TGT_TABLE, TargetSpec, resolve
+from sim.vehicle import VehicleParams
+
+DEFAULT_DURATION_S = 20.0
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    scenario: str = "rear"
+    controller: str = "expert-smooth"
+    seed: int = 0
+    duration_s: float | None = None  # None: 20 s, or a recorded trajectory's last time stamp
+    start: tuple[float, float, float] = (0.0, 0.0, 0.0)  # x [m], y [m], yaw [deg]
+    formation_offset_m: tuple[float, float] = (0.0, 0.0)
+    dt_s: float = DEFAULT_DT_S
+    smoothing: str = "error"
+    distance_band_m: float = 1.0
+    angle_band_deg: float = 20.0
+    window_s: float = 0.5
+    pid_gains: Gains6 = TRADITIONAL_GAINS
+    vehicle: VehicleParams = field(default_factory=VehicleParams)
+    noise: NoiseParams = field(default_factory=NoiseParams)
+    metrics: MetricParams = field(default_factory=MetricParams)
+
+
+def duration_for(target: TargetSpec, spec: RunSpec) -> float:
+    if spec.duration_s is not None:
+        return spec.duration_s
+    if target.kind == TGT_TABLE and target.end_time_s is not None:
+        return max(target.end_time_s, spec.dt_s)
+    return DEFAULT_DURATION_S
+
+
+def build_case(spec: RunSpec, table: RuleTable, target: TargetSpec | None = None) -> Case:
+    """The Case for a spec; raises ValueError (or ScenarioError) with a message for a person."""
+    tgt = target if target is not None else resolve(spec.scenario, spec.seed)
+    ctl = make_controller(spec.controller, table, gains=spec.pid_gains,
+                          smoothing=spec.smoothing, distance_band_m=spec.distance_band_m,
+                          angle_band_deg=spec.angle_band_deg, window_s=spec.window_s)  # fmt: skip
+    x, y, yaw_deg = spec.start
+    case = Case(
+        target=tgt, controller=ctl, vehicle=spec.vehicle, noise=spec.noise,
+        metrics=spec.metrics, start=(x, y, math.radians(yaw_deg)),
+        formation_offset_m=spec.formation_offset_m, seed=spec.seed,
+        duration_s=duration_for(tgt, spec), dt_s=spec.dt_s,
+    )  # fmt: skip
+    case.validate()
+    return case
+
+
+def with_controller(spec: RunSpec, name: str) -> RunSpec:
+    return replace(spec, controller=name)

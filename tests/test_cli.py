@@ -1,0 +1,173 @@
+"""The command line as a user types it: run, compare, traces, recorded scenarios, bench, and
+one clear message with exit status 2 for every bad input."""
+
+import csv
+import json
+import subprocess
+import sys
+
+import pytest
+
+import kb
+from app.cli import main
+
+METRIC_KEYS = {"average_deviation_m", "overshoot_m", "steady_state_deviation_m", "time_cost_s",
+               "max_control_jump", "rule_switches"}  # fmt: skip
+TRACE_COLUMNS = ["t", "x", "y", "yaw", "target_x", "target_y", "e_l", "e_a", "rule", "kp_a",
+                 "ki_a", "kd_a", "kp_l", "ki_l", "kd_l", "u_linear", "u_angular"]  # fmt: skip
+
+
+def cli(capsys, *args):
+    code = main(list(args))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_run_prints_the_metrics_as_json(capsys):
+    code, out, _ = cli(capsys, "run", "--scenario", "rear", "--controller", "expert-smooth",
+                       "--json")  # fmt: skip
+    assert code == 0
+    m = json.loads(out)
+    assert set(m) >= METRIC_KEYS
+    assert set(m["max_control_jump"]) == {"linear", "angular"}
+    assert m["rule_switches"] >= 1 and m["time_cost_s"] > 0
+
+
+def test_compare_keys_the_three_controllers(capsys):
+    code, out, _ = cli(capsys, "compare", "--scenario", "rear", "--json")
+    assert code == 0
+    res = json.loads(out)
+    assert set(res) == {"pid", "expert", "expert-smooth"}
+    for m in res.values():
+        assert set(m) >= METRIC_KEYS
+    assert res["pid"]["rule_switches"] == 0
+    code, text, _ = cli(capsys, "compare", "--scenario", "rear")
+    assert "historical average deviation" in text and "expert-smooth" in text
+
+
+def test_compare_equals_three_runs(capsys):
+    _, out, _ = cli(capsys, "compare", "--scenario", "random", "--seed", "4", "--json",
+                    "--duration", "8")  # fmt: skip
+    both = json.loads(out)
+    for name in ("pid", "expert-smooth"):
+        _, one, _ = cli(capsys, "run", "--scenario", "random", "--seed", "4", "--controller",
+                        name, "--json", "--duration", "8")  # fmt: skip
+        assert json.loads(one) == both[name]
+
+
+def test_trace_has_one_row_per_control_period(capsys, tmp_path):
+    path = tmp_path / "trace.csv"
+    code, _, _ = cli(capsys, "run", "--scenario", "circle", "--duration", "3", "--trace",
+                     str(path))  # fmt: skip
+    assert code == 0
+    rows = list(csv.DictReader(path.open()))
+    assert len(rows) == 150
+    assert list(rows[0])[: len(TRACE_COLUMNS)] == TRACE_COLUMNS
+    assert float(rows[1]["t"]) == pytest.approx(0.02)
+    assert all(-3.1416 < float(r["e_a"]) <= 3.1416 for r in rows)
+
+
+def test_recorded_scenario_runs_to_its_last_time_stamp(capsys, tmp_path):
+    p = tmp_path / "mocap.csv"
+    p.write_text("t,x,y,z\n" + "".join(f"{t * 0.5},{-0.2 * t},{0.1 * t},1.0\n"
+                                       for t in range(21)))  # fmt: skip
+    trace = tmp_path / "t.csv"
+    code, out, _ = cli(capsys, "run", "--scenario", str(p), "--json", "--trace", str(trace))
+    assert code == 0
+    assert json.loads(out)["duration_s"] == pytest.approx(10.0)
+    assert len(list(csv.DictReader(trace.open()))) == 500
+
+
+def test_custom_kb_start_pose_and_offset(capsys, tmp_path):
+    doc = kb.default_document().model_dump(mode="json")
+    doc["rules"][0][0]["linear"]["kp"] = 0.0  # never drive when close and ahead
+    p = tmp_path / "kb.json"
+    p.write_text(json.dumps(doc))
+    _, out, _ = cli(capsys, "run", "--scenario", "line", "--kb", str(p), "--json",
+                    "--start", "0,0,90", "--offset=-0.5,0")  # fmt: skip
+    _, base, _ = cli(capsys, "run", "--scenario", "line", "--json")
+    assert json.loads(out) != json.loads(base)
+
+
+BAD_ARGS = [
+    (["run", "--scenario", "nowhere"], "unknown scenario 'nowhere'"),
+    (["run", "--scenario", "missing.csv"], "missing.csv: cannot read"),
+    (["run", "--controller", "lqr"], "invalid choice: 'lqr'"),
+    (["run", "--start", "1,2"], "--start: expected 3"),
+    (["run", "--start", "1,2,nan"], "finite"),
+    (["run", "--duration", "-1"], "must be > 0"),
+    (["run", "--duration", "inf"], "finite"),
+    (["run", "--seed", "x"], "not a whole number"),
+    (["run", "--latency", "9"], "latency"),
+    (["run", "--angle-band", "130"], "angle band"),
+    (["run", "--pid-gains", "1,2,3"], "--pid-gains: expected 6"),
+    (["run", "--pid-gains=1,0,0,1,0,-1"], "each gain must be in [0, 100]"),
+    (["run", "--kb", "nothere.json"], "nothere.json: cannot read"),
+    (["bench", "--scenarios", "0"], "must be >= 1"),
+]
+
+
+@pytest.mark.parametrize(("args", "message"), BAD_ARGS)
+def test_bad_arguments_exit_2_with_one_message(args, message, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    proc = subprocess.run([sys.executable, "-m", "app.cli", *args], capture_output=True,
+                          text=True, timeout=120)  # fmt: skip
+    assert proc.returncode == 2, proc.stderr
+    assert message in proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert proc.stdout == ""
+
+
+BAD_CSV = [
+    ("", "empty"),
+    ("t,x\n0,1\n", ":1: header must name the columns t,x,y"),
+    ("t,x,y\n0,0,0\n1,one,0\n", ":3: column x: 'one' is not a number"),
+    ("t,x,y\n0,0,0\n1,NaN,0\n", ":3: column x: 'NaN' is not finite"),
+    ("t,x,y\n0,0,0\n0,1,0\n", ":3: time 0 s is not after"),
+    ("t,x,y\n0,0,0\n1,1e9,0\n", ":3: column x: 1e+09 m is beyond"),
+]
+
+
+@pytest.mark.parametrize(("text", "message"), BAD_CSV)
+def test_bad_scenario_file_exits_2_naming_file_and_line(text, message, tmp_path, capsys):
+    p = tmp_path / "flight.csv"
+    p.write_text(text)
+    code, out, err = cli(capsys, "run", "--scenario", str(p))
+    assert code == 2 and out == ""
+    assert err.startswith(f"expertpid: error: {p}")
+    assert message in err
+
+
+def test_bad_knowledge_base_file_exits_2_with_the_validation_message(tmp_path, capsys):
+    doc = kb.default_document().model_dump(mode="json")
+    doc["distance_thresholds_m"] = [5.0, 3.0]
+    p = tmp_path / "kb.json"
+    p.write_text(json.dumps(doc))
+    code, _, err = cli(capsys, "compare", "--kb", str(p))
+    assert code == 2
+    assert f"{p}: distance_thresholds_m: thresholds must be strictly increasing" in err
+    p.write_text("{not json")
+    code, _, err = cli(capsys, "run", "--kb", str(p))
+    assert code == 2 and "line 1, column 2: not valid JSON" in err
+
+
+def test_unwritable_trace_exits_2(tmp_path, capsys):
+    code, _, err = cli(capsys, "run", "--duration", "1", "--trace",
+                       str(tmp_path / "no" / "such" / "dir.csv"))  # fmt: skip
+    assert code == 2 and "cannot write the trace" in err
+
+
+def test_bench_prints_its_figures(capsys):
+    code, out, _ = cli(capsys, "bench", "--scenarios", "64", "--steps", "50", "--json")
+    assert code == 0
+    r = json.loads(out)
+    for key in (
+        "robot_steps_per_s",
+        "single_robot_steps_per_s",
+        "reference_robot_steps_per_s",
+        "speedup_vs_reference",
+        "single_step_us",
+        "memory_ratio_10x_steps",
+    ):
+        assert r[key] > 0, key
+    assert r["scenarios"] == 64 and r["steps"] == 50
