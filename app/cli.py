@@ -256,6 +256,26 @@ def build_parser() -> argparse.ArgumentParser:
     compare.add_argument("--json", action="store_true", help="print the comparison as JSON")
     compare.set_defaults(handler=_compare)
 
+    sweep = sub.add_parser(
+        "sweep",
+        help="where the paper's direction holds: a grid of the command scale and the speed limit",
+    )
+    _add_scenario_options(sweep)
+    sweep.add_argument(
+        "--scales",
+        default="1,2,3,4,5,6,8",
+        metavar="K,K,..",
+        help="command scales (default 1,2,3,4,5,6,8)",
+    )
+    sweep.add_argument(
+        "--speeds",
+        default="0.4,0.6,0.8,1.0",
+        metavar="V,V,..",
+        help="speed limits in m/s (default 0.4,0.6,0.8,1.0)",
+    )
+    sweep.add_argument("--json", action="store_true")
+    sweep.set_defaults(handler=_sweep)
+
     bench = sub.add_parser("bench", help="throughput of the batch engine and the single path")
     bench.add_argument("--scenarios", type=_count, default=10_000, metavar="N")
     bench.add_argument("--steps", type=_count, default=3_000, metavar="S")
@@ -392,6 +412,32 @@ def _compare(args: argparse.Namespace) -> int:
     else:
         print(f"scenario {target.name}, seed {args.seed}, {cases[0].duration_s:g} s")
         print(_table(results))
+    return 0
+
+
+def _positive_list(text: str, what: str) -> list[float]:
+    try:
+        values = [float(p) for p in text.split(",")]
+    except ValueError:
+        raise CliError(f"{what}: {text!r} is not a list of numbers") from None
+    if not values or not all(math.isfinite(v) and v > 0.0 for v in values):
+        raise CliError(f"{what}: values must be finite and > 0")
+    return values
+
+
+def _sweep(args: argparse.Namespace) -> int:
+    from app.sweep import format_sweep, run_sweep
+
+    table, target = _load_inputs(args)
+    scales = _positive_list(args.scales, "--scales")
+    speeds = _positive_list(args.speeds, "--speeds")
+    spec = _spec(args)
+    _case(spec, table, target)  # report a bad option before the grid runs
+    try:
+        rows = run_sweep(spec, table, target, scales, speeds)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    print(json.dumps(rows, indent=2) if args.json else format_sweep(rows))
     return 0
 
 

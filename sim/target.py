@@ -168,13 +168,15 @@ def circle(radius_m: float = 2.0, speed_m_s: float = 0.4) -> TargetSpec:
     )
 
 
-def random_motion(seed: int, arena_half_m: float = 3.0, speed_max_m_s: float = 0.5) -> TargetSpec:
+def random_motion(
+    seed: int, arena_half_m: float = 3.0, speed_max_m_s: float = 0.5, lead_m: float = 1.0
+) -> TargetSpec:
     """Seeded smooth random motion (the paper's Fig. 11 case): per axis a sum of two sines with
     random frequencies (0.1-0.6 rad/s) and phases, scaled so that the UAV stays within
-    +-arena_half_m of the origin, where it starts, and its ground speed stays below
+    +-arena_half_m of its start, lead_m ahead of the UGV, and its ground speed stays below
     speed_max_m_s."""
     rng = np.random.default_rng(seed)
-    params: list[float] = [0.0, 0.0]  # centres, shifted below so that it starts at the origin
+    params: list[float] = [lead_m, 0.0]  # centres, shifted below so that it starts at the lead
     for axis in range(2):
         amp = rng.uniform(0.5, 1.0, 2)
         omega = rng.uniform(0.1, 0.6, 2)

@@ -35,9 +35,9 @@ def test_circle_and_line_and_lateral():
 @pytest.mark.parametrize("seed", range(20))
 def test_random_motion_is_seeded_bounded_and_speed_limited(seed):
     r = target.random_motion(seed, arena_half_m=3.0, speed_max_m_s=0.5)
-    assert r.position(0.0) == pytest.approx((0.0, 0.0), abs=1e-12)
+    assert r.position(0.0) == pytest.approx((1.0, 0.0), abs=1e-12)
     ts = np.arange(0.0, 300.0, 0.05)
-    pts = np.array([r.position(t) for t in ts])
+    pts = np.array([r.position(t) for t in ts]) - (1.0, 0.0)
     assert np.abs(pts).max() <= 3.0 + 1e-9
     speed = np.hypot(*np.diff(pts, axis=0).T) / 0.05
     assert speed.max() <= 0.5 + 1e-6

@@ -1,0 +1,62 @@
+"""`expertpid sweep`: does the paper's direction hold, and over which range of the command
+scale and of the vehicle's speed limit? One batch runs the three controllers at every grid
+point (the batch engine, so the whole grid costs about one second).
+
+The direction, per grid point, is the paper's claim for the rear case: expert-smooth lower than
+the traditional PID on average deviation, overshoot and time cost, not higher on steady-state
+deviation, and with smoothing a max_control_jump at most half the unsmoothed expert's.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import Any
+
+from sim.controllers import CONTROLLER_NAMES
+from sim.engine import Batch
+from sim.scenarios import RunSpec, build_case
+
+CHECKS = ("average_deviation", "overshoot", "time_cost", "steady_state", "jump_halved")
+
+
+def direction(m: dict[str, dict[str, Any]]) -> dict[str, bool]:
+    pid, exp, smo = m["pid"], m["expert"], m["expert-smooth"]
+    tc_s, tc_p = smo["time_cost_s"], pid["time_cost_s"]
+    return {
+        "average_deviation": smo["average_deviation_m"] < pid["average_deviation_m"],
+        "overshoot": smo["overshoot_m"] < pid["overshoot_m"],
+        "time_cost": tc_s is not None and (tc_p is None or tc_s < tc_p),
+        "steady_state": (smo["steady_state_deviation_m"] or 0.0)
+        <= (pid["steady_state_deviation_m"] or 0.0),
+        "jump_halved": all(
+            smo["max_control_jump"][ch] <= 0.5 * exp["max_control_jump"][ch]
+            for ch in ("linear", "angular")
+        ),
+    }
+
+
+def run_sweep(spec: RunSpec, table: Any, target: Any, scales: list[float],
+              speeds: list[float]) -> list[dict[str, Any]]:  # fmt: skip
+    grid = [(k, v) for k in scales for v in speeds]
+    cases = []
+    for k, v in grid:
+        vehicle = replace(spec.vehicle, command_scale=k, speed_max_m_s=v)
+        for name in CONTROLLER_NAMES:
+            cases.append(build_case(replace(spec, controller=name, vehicle=vehicle), table,
+                                    target))  # fmt: skip
+    metrics = Batch(cases).run()
+    out = []
+    for g, (k, v) in enumerate(grid):
+        m = {n: metrics[3 * g + i].to_dict() for i, n in enumerate(CONTROLLER_NAMES)}
+        out.append({"command_scale": k, "speed_max_m_s": v, "holds": direction(m),
+                    "metrics": m})  # fmt: skip
+    return out
+
+
+def format_sweep(rows: list[dict[str, Any]]) -> str:
+    head = f"{'scale':>6} {'v_max':>6}  " + " ".join(f"{c:>17}" for c in CHECKS)
+    lines = [head]
+    for r in rows:
+        marks = " ".join(f"{'yes' if r['holds'][c] else 'no':>17}" for c in CHECKS)
+        lines.append(f"{r['command_scale']:>6g} {r['speed_max_m_s']:>6g}  {marks}")
+    return "\n".join(lines)
