@@ -38,7 +38,7 @@ class Gains(BaseModel):
     """One PID channel's gains. Angular: rad/s per rad of e_a; linear: m/s per m of e_l
     (both in command units, scaled by the driver's command scale)."""
 
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True, strict=True)
     kp: GainValue
     ki: GainValue
     kd: GainValue
@@ -47,7 +47,7 @@ class Gains(BaseModel):
 class Rule(BaseModel):
     """One cell of the table: the gains of both channels while the errors lie in the cell."""
 
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True, strict=True)
     name: Annotated[str, Field(min_length=1, max_length=64)] | None = None
     angular: Gains
     linear: Gains
@@ -75,7 +75,7 @@ class KnowledgeBaseDocument(BaseModel):
     """A knowledge base: thresholds on e_l and |e_a|, which side each boundary belongs to,
     and the rule table ``rules[row][col]`` (rows: ascending e_l; columns: ascending |e_a|)."""
 
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True, strict=True)
 
     schema_version: Literal[1] = 1
     name: Annotated[str, Field(min_length=1, max_length=MAX_NAME)]
@@ -227,6 +227,8 @@ def parse_document(text: str, source: str = "knowledge base") -> KnowledgeBaseDo
     """Parse and validate a JSON document; raise KnowledgeBaseError naming what is wrong."""
     try:
         data: Any = json.loads(text, parse_constant=_reject_constant)
+    except RecursionError:
+        raise KnowledgeBaseError(source, ["(document): nested too deeply"]) from None
     except json.JSONDecodeError as exc:
         raise KnowledgeBaseError(
             source, [f"line {exc.lineno}, column {exc.colno}: not valid JSON ({exc.msg})"]

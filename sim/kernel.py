@@ -84,7 +84,9 @@ def _advance_range(
         tp = p[L.P_TGT0 : L.P_TGT0 + L.N_TGT]
 
         radius = p[L.P_R]
+        half_r = 0.5 * radius
         track = p[L.P_TRACK]
+        r_over_track = radius / track
         wheel_max = p[L.P_WHEEL_MAX]
         scale = p[L.P_SCALE]
         v_max = p[L.P_V_MAX]
@@ -95,6 +97,7 @@ def _advance_range(
         lag = 1.0 - math.exp(-h / p[L.P_WHEEL_TAU])
         max_dw = p[L.P_WHEEL_ACC] * h
         alpha_d = dt / (p[L.P_DTAU] + dt)
+        inv_dt = 1.0 / dt
         half_l = p[L.P_HALF_L] if smooth == L.SMOOTH_ERROR else 0.0
         half_a = p[L.P_HALF_A] if smooth == L.SMOOTH_ERROR else 0.0
         window = p[L.P_WINDOW]
@@ -189,10 +192,10 @@ def _advance_range(
             de_l = e_l - el_prev
             de_a = wrap_angle(e_a - ea_prev)
             u_l, p_l, integ_l, d_l, df_l = pid_step(
-                e_l, de_l, has_prev, integ_l, df_l, g[3], g[4], g[5], dt, alpha_d, lim_l
+                e_l, de_l, has_prev, integ_l, df_l, g[3], g[4], g[5], dt, inv_dt, alpha_d, lim_l
             )
             u_a, p_a, integ_a, d_a, df_a = pid_step(
-                e_a, de_a, has_prev, integ_a, df_a, g[0], g[1], g[2], dt, alpha_d, lim_a
+                e_a, de_a, has_prev, integ_a, df_a, g[0], g[1], g[2], dt, inv_dt, alpha_d, lim_a
             )
 
             # Time-domain smoothing: at a switch the output continues from what the old rule
@@ -257,8 +260,8 @@ def _advance_range(
                 r[L.R_SHARE] = share
                 for i in range(8):
                     r[L.R_CUBIC0 + i] = cub[i]
-                r[L.R_V] = 0.5 * radius * (wr + wl)
-                r[L.R_OMEGA] = radius * (wr - wl) / track
+                r[L.R_V] = half_r * (wr + wl)
+                r[L.R_OMEGA] = r_over_track * (wr - wl)
                 r[L.R_WR] = wr
                 r[L.R_WL] = wl
                 r[L.R_CROSS] = cross
@@ -296,8 +299,8 @@ def _advance_range(
                     n1, n2 = normal_pair(seed, k, STREAM_FLOOR + 2 * sub)
                     gr *= 1.0 + sig_floor * n1
                     gl *= 1.0 + sig_floor * n2
-                v = 0.5 * radius * (gr + gl)
-                omega = radius * (gr - gl) / track
+                v = half_r * (gr + gl)
+                omega = r_over_track * (gr - gl)
                 x, y, yaw = move(x, y, yaw, v, omega, h)
                 m_path += abs(v) * h
 

@@ -128,8 +128,9 @@ def update(m, t, x, y, tx, ty, u_l, u_a, ul_prev, ua_prev, rule, rule_prev, has_
         mdy = ty - pty
         md = math.sqrt(mdx * mdx + mdy * mdy)
         if md > head_step:
-            hx = mdx / md
-            hy = mdy / md
+            inv = 1.0 / md
+            hx = mdx * inv
+            hy = mdy * inv
             moved = True
     rx = x - tx
     ry = y - ty

@@ -24,16 +24,18 @@ def pid_step(
     ki: float,
     kd: float,
     dt: float,
+    inv_dt: float,
     alpha_d: float,
     limit: float,
 ) -> tuple[float, float, float, float, float]:
-    """One period. e: error; de: e - e_prev (wrapped for angles); alpha_d = dt / (tau + dt).
+    """One period. e: error; de: e - e_prev (wrapped for angles); inv_dt = 1 / dt;
+    alpha_d = dt / (tau + dt).
 
     Returns (u, p, i, d, dfilt'): the clamped output, its three terms (i is also the next
     integral state) and the next filtered derivative."""
     p = kp * e
     if has_prev:
-        dfilt += alpha_d * (de / dt - dfilt)
+        dfilt += alpha_d * (de * inv_dt - dfilt)
     else:
         dfilt = 0.0
     d = kd * dfilt

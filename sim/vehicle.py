@@ -63,8 +63,9 @@ def wheel_setpoints(
     Wheel saturation scales both wheels together, keeping the commanded curvature."""
     v = min(max(scale * u_linear, -v_max), v_max)
     w = min(max(scale * u_angular, -w_max), w_max)
-    wr = (v + 0.5 * w * track) / radius
-    wl = (v - 0.5 * w * track) / radius
+    inv_r = 1.0 / radius  # (the kernel's callers are inlined: this folds into a constant)
+    wr = (v + 0.5 * w * track) * inv_r
+    wl = (v - 0.5 * w * track) * inv_r
     m = max(abs(wr), abs(wl))
     if m > wheel_max:
         f = wheel_max / m

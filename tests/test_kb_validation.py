@@ -25,6 +25,9 @@ BAD = [
     (edited(["rules", 2, 1, "angular", "kp"], -0.1), "rules[2][1].angular.kp", "greater than"),
     (edited(["rules", 0, 0, "linear", "kd"], 1e6), "rules[0][0].linear.kd", "less than"),
     (edited(["rules", 0, 0, "linear", "ki"], "fast"), "rules[0][0].linear.ki", "number"),
+    (edited(["rules", 0, 0, "linear", "ki"], "0.3"), "rules[0][0].linear.ki", "number"),
+    (edited(["rules", 0, 0, "linear", "ki"], True), "rules[0][0].linear.ki", "number"),
+    (edited(["distance_thresholds_m"], ["3", 5.0]), "distance_thresholds_m[0]", "number"),
     (edited(["distance_thresholds_m"], [5.0, 3.0]), "distance_thresholds_m", "increasing"),
     (edited(["distance_thresholds_m"], [3.0, 3.0]), "distance_thresholds_m", "increasing"),
     (edited(["distance_thresholds_m"], [-1.0, 3.0]), "distance_thresholds_m", "outside"),
@@ -92,3 +95,8 @@ def test_document_round_trips_through_json():
     again = kb.parse_document(kb.dump_document(doc))
     assert again == doc
     assert copy.deepcopy(again.model_dump()) == doc.model_dump()
+
+
+def test_deeply_nested_json_is_rejected_not_crashed():
+    with pytest.raises(kb.KnowledgeBaseError, match="nested too deeply"):
+        kb.parse_document("[" * 100_000 + "]" * 100_000, "deep.json")

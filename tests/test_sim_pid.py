@@ -17,7 +17,7 @@ def run(errors, kp, ki, kd, limit=10.0, gains_at=None):
             kp, ki, kd = gains_at[k]
         de = 0.0 if prev is None else e - prev
         u, p, i, d, dfilt = pid_step(e, de, prev is not None, integ, dfilt, kp, ki, kd, DT,
-                                     ALPHA, limit)  # fmt: skip
+                                     1.0 / DT, ALPHA, limit)  # fmt: skip
         integ = i
         prev = e
         out.append((u, p, i, d))
