@@ -63,24 +63,24 @@ def _non_negative(text: str) -> float:
     return v
 
 
-def _count(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"{text!r} must be >= 1")
-    return v
+def _whole(low: int, high: int | None = None) -> Any:
+    """An argparse type for a whole number in [low, high)."""
+
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+        if v < low or (high is not None and v >= high):
+            bound = f"must be >= {low}" if high is None else f"must be in [{low}, {high})"
+            raise argparse.ArgumentTypeError(f"{text!r} {bound}")
+        return v
+
+    return parse
 
 
-def _seed(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
-    if not 0 <= v < 2**63:
-        raise argparse.ArgumentTypeError(f"{text!r} must be in [0, 2^63)")
-    return v
+_count = _whole(1)
+_seed = _whole(0, 2**63)
 
 
 def _add_scenario_options(p: argparse.ArgumentParser) -> None:
