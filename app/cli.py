@@ -455,9 +455,29 @@ def _serve(args: argparse.Namespace) -> int:
     return serve(host=args.host, port=args.port, db_url=args.db)
 
 
+LIST_OPTIONS = ("--start", "--offset", "--pid-gains")
+
+
+def _join_negative_lists(argv: Sequence[str]) -> list[str]:
+    """`--start -1,0,90` reads as `--start=-1,0,90`: argparse would take "-1,0,90" for an
+    option, since it is not a plain negative number."""
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        tok = argv[i]
+        nxt = argv[i + 1] if i + 1 < len(argv) else ""
+        if tok in LIST_OPTIONS and nxt.startswith("-") and "," in nxt:
+            out.append(f"{tok}={nxt}")
+            i += 2
+        else:
+            out.append(tok)
+            i += 1
+    return out
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(_join_negative_lists(sys.argv[1:] if argv is None else argv))
     try:
         return int(args.handler(args))
     except CliError as exc:

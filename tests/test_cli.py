@@ -78,13 +78,19 @@ def test_recorded_scenario_runs_to_its_last_time_stamp(capsys, tmp_path):
     assert len(list(csv.DictReader(trace.open()))) == 500
 
 
+def test_negative_start_pose_is_read_as_numbers(capsys):
+    code, out, _ = cli(capsys, "run", "--scenario", "line", "--start", "-1,-0.5,-30", "--json",
+                       "--duration", "2")  # fmt: skip
+    assert code == 0 and json.loads(out)["duration_s"] == pytest.approx(2.0)
+
+
 def test_custom_kb_start_pose_and_offset(capsys, tmp_path):
     doc = kb.default_document().model_dump(mode="json")
     doc["rules"][0][0]["linear"]["kp"] = 0.0  # never drive when close and ahead
     p = tmp_path / "kb.json"
     p.write_text(json.dumps(doc))
     _, out, _ = cli(capsys, "run", "--scenario", "line", "--kb", str(p), "--json",
-                    "--start", "0,0,90", "--offset=-0.5,0")  # fmt: skip
+                    "--start", "0,0,90", "--offset", "-0.5,0")  # fmt: skip
     _, base, _ = cli(capsys, "run", "--scenario", "line", "--json")
     assert json.loads(out) != json.loads(base)
 
