@@ -7,7 +7,7 @@ into the `Case` the engine runs. Defaults are the documented defaults of the lab
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 from kb.table import RuleTable
 from sim.controllers import TRADITIONAL_GAINS, Gains6, make_controller
@@ -61,7 +61,3 @@ def build_case(spec: RunSpec, table: RuleTable, target: TargetSpec | None = None
     )  # fmt: skip
     case.validate()
     return case
-
-
-def with_controller(spec: RunSpec, name: str) -> RunSpec:
-    return replace(spec, controller=name)

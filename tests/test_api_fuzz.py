@@ -1,9 +1,11 @@
 """Schema-based fuzzing of the whole REST API with schemathesis: for generated requests,
 valid and invalid, no 5xx and every response (status, headers, body) as the OpenAPI schema
-declares it. Deterministic (derandomized) and bounded by max_examples."""
+declares it. Deterministic (derandomized) and bounded by max_examples; `scripts/fuzz-long`
+runs it longer and randomized (EXPERTPID_FUZZ_EXAMPLES, EXPERTPID_FUZZ_RANDOM=1)."""
 
 from __future__ import annotations
 
+import os
 import tempfile
 from collections import Counter
 from collections.abc import Iterator
@@ -17,7 +19,8 @@ from schemathesis.config import SchemathesisConfig
 from app.main import create_app
 from app.settings import Settings
 
-MAX_EXAMPLES = 40
+MAX_EXAMPLES = int(os.environ.get("EXPERTPID_FUZZ_EXAMPLES", "40"))
+DERANDOMIZE = os.environ.get("EXPERTPID_FUZZ_RANDOM") != "1"
 
 _tmp = tempfile.TemporaryDirectory(prefix="expertpid-fuzz-")
 app = create_app(Settings(db_url=f"sqlite:///{Path(_tmp.name) / 'fuzz.db'}"))
@@ -54,7 +57,7 @@ def report() -> Iterator[None]:
 @settings(
     max_examples=MAX_EXAMPLES,
     deadline=None,
-    derandomize=True,
+    derandomize=DERANDOMIZE,
     database=None,
     suppress_health_check=list(HealthCheck),
 )
