@@ -21,7 +21,7 @@ from numba import njit, prange
 from kb.inference import blend_gains, wrap_angle
 from sim import layout as L
 from sim import metrics
-from sim.noise import STREAM_FLOOR, STREAM_POSE, STREAM_TARGET, normal_pair
+from sim.noise import STREAM_FLOOR, STREAM_POSE, STREAM_TARGET, STREAM_YAW, normal_pair
 from sim.pid import pid_step
 from sim.target import target_position
 from sim.vehicle import move, wheel_loop, wheel_setpoints
@@ -166,7 +166,7 @@ def _advance_range(
                     mtx += sig_pos * n1
                     mty += sig_pos * n2
                 if sig_yaw > 0.0:
-                    n1, _ = normal_pair(seed, k, STREAM_POSE + 2)
+                    n1, _ = normal_pair(seed, k, STREAM_YAW)
                     myaw = wrap_angle(myaw + sig_yaw * n1)
 
             # Tracking errors, eq. (6)-(11).

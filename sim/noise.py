@@ -19,12 +19,14 @@ _S30 = np.uint64(30)
 _S27 = np.uint64(27)
 _S31 = np.uint64(31)
 _S11 = np.uint64(11)
-_STREAMS = np.uint64(64)
+_STREAMS = np.uint64(256)
 _INV53 = 1.0 / 9007199254740992.0
 
-STREAM_POSE = 0  # 2 normals: pose x, y; then 2 more: yaw, (unused)
-STREAM_TARGET = 2  # 2 normals: target x, y
-STREAM_FLOOR = 4  # + 2 * substep: 2 normals per physics substep
+STREAM_POSE = 0  # streams 0, 1: the UGV's measured x, y
+STREAM_TARGET = 2  # streams 2, 3: the UAV's measured x, y
+STREAM_YAW = 4  # streams 4, 5: the UGV's measured yaw (one of the pair is used)
+STREAM_FLOOR = 6  # + 2 * substep: the two wheels, per physics substep (substeps <= 100)
+N_STREAMS = 256  # streams per step; every stream above stays below it
 
 
 @njit(cache=True, inline="always")
@@ -37,7 +39,7 @@ def _mix(z: np.uint64) -> np.uint64:
 
 @njit(cache=True, inline="always")
 def uniform(seed: int, step: int, stream: int) -> float:
-    """A uniform number in (0, 1) for (seed, step, stream); stream < 64."""
+    """A uniform number in (0, 1) for (seed, step, stream); stream < N_STREAMS."""
     key = _mix(np.uint64(seed) * _GOLDEN + np.uint64(1))
     z = _mix(key + (np.uint64(step) * _STREAMS + np.uint64(stream)) * _GOLDEN)
     return (float(z >> _S11) + 0.5) * _INV53
