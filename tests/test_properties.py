@@ -86,3 +86,41 @@ def test_smoothed_gains_stay_within_the_neighbouring_rules(e_l, e_a):
     assert np.all(g <= TABLE.gains.max(axis=(0, 1)) + 1e-12)
     r = kb.infer(TABLE, e_l, e_a, DIST_BAND, ANGLE_BAND)
     assert 0.0 < r.share <= 1.0
+
+
+@st.composite
+def tables(draw):
+    """Valid knowledge bases of any shape: 0-5 thresholds per axis, any boundary sides."""
+    d = sorted(draw(st.sets(st.floats(0.1, 50.0), max_size=5)))
+    a = sorted(draw(st.sets(st.floats(1.0, 179.0), max_size=5)))
+    side = st.sampled_from(["below", "above"])
+    gain = st.floats(0.0, 2.0)
+    rule = st.builds(lambda *g: {"angular": dict(zip(["kp", "ki", "kd"], g[:3], strict=True)),
+                                 "linear": dict(zip(["kp", "ki", "kd"], g[3:], strict=True))},
+                     *[gain] * 6)  # fmt: skip
+    doc = {
+        "name": "drawn",
+        "distance_thresholds_m": d,
+        "distance_boundaries": draw(st.lists(side, min_size=len(d), max_size=len(d))),
+        "angle_thresholds_deg": a,
+        "angle_boundaries": draw(st.lists(side, min_size=len(a), max_size=len(a))),
+        "rules": [[draw(rule) for _ in range(len(a) + 1)] for _ in range(len(d) + 1)],
+    }
+    return kb.validate_document(doc).to_table()
+
+
+@settings(max_examples=200)
+@given(tables(), distance, finite)
+def test_any_table_yields_exactly_one_rule_for_every_finite_input(table, e_l, e_a):
+    r = kb.infer(table, e_l, e_a)
+    assert 0 <= r.rule < table.n_rules
+    rows = [
+        i
+        for i in range(table.n_rows)
+        if _in_interval(e_l, i, table.distance_thresholds_m, table.distance_above)
+    ]
+    cols = [j for j in range(table.n_cols)
+            if _in_interval(abs(wrap_angle(e_a)), j, table.angle_thresholds_rad,
+                            table.angle_above)]  # fmt: skip
+    assert rows == [r.row] and cols == [r.col]
+    assert [r.gains[g] for g in kb.GAIN_NAMES] == list(table.gains[r.row, r.col])
