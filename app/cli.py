@@ -14,6 +14,8 @@ from collections.abc import Sequence
 from dataclasses import replace
 from typing import Any
 
+from sim.controllers import CONTROLLER_NAMES, SMOOTHING_MODES
+
 
 class CliError(Exception):
     """A user error: printed as one message, exit status 2."""
@@ -120,7 +122,7 @@ def _add_scenario_options(p: argparse.ArgumentParser) -> None:
     c = p.add_argument_group("controller")
     c.add_argument(
         "--smoothing",
-        choices=("error", "time"),
+        choices=SMOOTHING_MODES,
         default="error",
         help="expert-smooth: cubic in the error domain (default) or in time",
     )
@@ -243,7 +245,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_scenario_options(run)
     run.add_argument(
         "--controller",
-        choices=("pid", "expert", "expert-smooth"),
+        choices=CONTROLLER_NAMES,
         default="expert-smooth",
         help="default expert-smooth",
     )
@@ -401,7 +403,6 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _compare(args: argparse.Namespace) -> int:
-    from sim.controllers import CONTROLLER_NAMES
     from sim.engine import Batch
 
     table, target = _load_inputs(args)

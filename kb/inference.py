@@ -45,24 +45,6 @@ def interval_index(x: float, thresholds: np.ndarray, above: np.ndarray, n: int) 
 
 
 @njit(cache=True, inline="always")
-def step_weight(x: float, threshold: float, above: bool, half_width: float) -> float:
-    """Weight of the side above a threshold: 0 below the band, 1 above it, a cubic between.
-
-    The cubic 3u^2 - 2u^3 (u from 0 to 1 across the band) has zero slope at both band edges,
-    so the gains are continuous in the errors with a continuous first derivative.
-    """
-    if half_width <= 0.0:
-        return 1.0 if (x > threshold) | ((x == threshold) & above) else 0.0
-    lo = threshold - half_width
-    if x <= lo:
-        return 0.0
-    if x >= threshold + half_width:
-        return 1.0
-    u = (x - lo) / (2.0 * half_width)
-    return u * u * (3.0 - 2.0 * u)
-
-
-@njit(cache=True, inline="always")
 def _band(
     x: float, thresholds: np.ndarray, n: int, hard: int, half_width: float
 ) -> tuple[int, int, float, float, float, float, float]:

@@ -354,10 +354,6 @@ class KnowledgeBaseStore:
         if exists is None:
             self._insert_new(conn, DEFAULT_KB_ID, default_document(), "create")
 
-    def ping(self) -> None:
-        with self._transaction(write=False) as conn:
-            conn.execute(text("SELECT 1"))
-
     # -- reads ------------------------------------------------------------------------------
 
     def summaries(self) -> list[KnowledgeBaseSummary]:

@@ -117,10 +117,6 @@ def target_position(
 # --- built-in scenarios --------------------------------------------------------------------
 
 
-def hover(x_m: float, y_m: float) -> TargetSpec:
-    return TargetSpec("hover", TGT_SEGMENT, (x_m, y_m, x_m, y_m, 0.0, 0.0))
-
-
 def segment(
     name: str,
     start: tuple[float, float],

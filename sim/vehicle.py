@@ -36,16 +36,6 @@ class VehicleParams:
         if self.command_scale > 1000.0:
             raise ValueError("vehicle.command_scale must be <= 1000")
 
-    @property
-    def linear_limit(self) -> float:
-        """Output limit of the linear PID, in command units: the driver's speed limit."""
-        return self.speed_max_m_s / self.command_scale
-
-    @property
-    def angular_limit(self) -> float:
-        """Output limit of the angular PID, in command units: the driver's turn-rate limit."""
-        return self.turn_rate_max_rad_s / self.command_scale
-
 
 @njit(cache=True, inline="always")
 def wheel_setpoints(
