@@ -1,4 +1,5 @@
-"""The knowledge base: its document model and validation, its compiled table, inference."""
+"""The knowledge base: its document model and validation, its storage; documents compile to
+the simulation's `sim.expert.RuleTable`, and inference is `sim.expert`'s (re-exported here)."""
 
 from kb.document import (
     KnowledgeBaseDocument,
@@ -9,8 +10,7 @@ from kb.document import (
     parse_document,
     validate_document,
 )
-from kb.inference import Inference, check_band_widths, infer, wrap_angle
-from kb.table import GAIN_NAMES, RuleTable
+from sim.expert import GAIN_NAMES, Inference, RuleTable, check_band_widths, infer, wrap_angle
 
 __all__ = [
     "GAIN_NAMES",

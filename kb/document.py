@@ -21,12 +21,9 @@ from pydantic import (
     field_validator,
 )
 
-from kb.table import RuleTable
+from sim.expert import MAX_GAIN, MAX_THRESHOLDS, RuleTable
 
-MAX_GAIN = 100.0
-"""No rule of a tracking PID needs a larger gain; a larger one is a typo."""
 MAX_DISTANCE_M = 1000.0
-MAX_THRESHOLDS = 16
 MAX_NAME = 100
 
 GainValue = Annotated[float, Field(ge=0.0, le=MAX_GAIN, allow_inf_nan=False)]

@@ -2,7 +2,7 @@
 
 numba invalidates a cached function when its own source file changes, but not when a function
 it inlines from another file does (documented numba behaviour): the kernel inlines the PID, the
-vehicle, the targets, the noise, the metrics and kb's inference, so an edit to any of those
+vehicle, the targets, the noise, the metrics and the expert controller, so an edit to any of those
 would otherwise run stale machine code. Before the kernel is imported, the compiled files of
 sim/ are dropped whenever the sources they were built from changed.
 """
@@ -18,8 +18,7 @@ STAMP = "numba-sources.sha256"
 
 def kernel_sources(root: Path) -> list[Path]:
     """Every file whose compiled code can end up inlined in sim's kernels."""
-    kb = [root / "kb" / name for name in ("inference.py", "table.py")]
-    return sorted((root / "sim").glob("*.py")) + [p for p in kb if p.exists()]
+    return sorted((root / "sim").glob("*.py"))
 
 
 def drop_stale_cache(root: Path) -> bool:

@@ -6,16 +6,17 @@
 - ``expert``: gains switched by the knowledge base's rules (hard switching).
 - ``expert-smooth``: the same with the cubic smoothing of eq. (15), read in the error domain
   (default: a band around each threshold) or in time (a window after each switch).
+
+The defaults of every knob are the fields' defaults here, written once.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
-from kb.inference import check_band_widths
-from kb.table import RuleTable
 from sim import layout as L
+from sim.expert import MAX_GAIN, RuleTable, check_band_widths
 
 Gains6 = tuple[float, float, float, float, float, float]
 
@@ -24,65 +25,77 @@ TRADITIONAL_GAINS: Gains6 = (0.3, 0.1, 0.08, 0.2, 0.0, 0.0)
 
 CONTROLLER_NAMES = ("pid", "expert", "expert-smooth")
 SMOOTHING_MODES = ("error", "time")
+_SMOOTHING_CODES = {"none": L.SMOOTH_NONE, "error": L.SMOOTH_ERROR, "time": L.SMOOTH_TIME}
+
+
+@dataclass(frozen=True)
+class Smoothing:
+    """The cubic smoothing of eq. (15) (SPEC §5). mode: "error" (bands of full width
+    distance_band_m / angle_band_deg centred on each threshold), "time" (a window of window_s
+    after each switch) or "none"."""
+
+    mode: str = "error"
+    distance_band_m: float = 1.0
+    angle_band_deg: float = 20.0
+    window_s: float = 0.5
 
 
 @dataclass(frozen=True, eq=False)
 class ControllerSpec:
     """What the kernel needs to run one controller.
 
-    distance_band_m / angle_band_deg: full widths of the error-domain smoothing bands, centred
-    on each threshold. window_s: the time-domain smoothing window. derivative_tau_s: the
-    derivative filter's time constant (both channels)."""
+    derivative_tau_s: the derivative filter's time constant (both channels);
+    arrival_radius_m: inside this distance the heading command holds still (0: off, as in
+    the paper)."""
 
     name: str
     kind: int
     table: RuleTable
     gains: Gains6 = TRADITIONAL_GAINS
-    smoothing: str = "none"
-    distance_band_m: float = 1.0
-    angle_band_deg: float = 20.0
-    window_s: float = 0.5
+    smoothing: Smoothing = field(default_factory=lambda: Smoothing(mode="none"))
     derivative_tau_s: float = 0.05
+    arrival_radius_m: float = 0.0
 
     def validate(self) -> None:
         for i, g in enumerate(self.gains):
-            if not (math.isfinite(g) and 0.0 <= g <= 100.0):
-                raise ValueError(f"controller gain {i} must be in [0, 100] (got {g!r})")
+            if not (math.isfinite(g) and 0.0 <= g <= MAX_GAIN):
+                raise ValueError(f"controller gain {i} must be in [0, {MAX_GAIN:g}] (got {g!r})")
         if not (math.isfinite(self.derivative_tau_s) and self.derivative_tau_s >= 0.0):
             raise ValueError("derivative filter time constant must be finite and >= 0")
-        if self.smoothing == "error":
-            check_band_widths(self.table, self.distance_band_m, math.radians(self.angle_band_deg))
-        elif self.smoothing == "time":
-            if not (math.isfinite(self.window_s) and 0.0 < self.window_s <= 60.0):
-                raise ValueError(f"smoothing window must be in (0, 60] s (got {self.window_s!r})")
-        elif self.smoothing != "none":
-            raise ValueError(f"unknown smoothing {self.smoothing!r}: use error or time")
+        if not (math.isfinite(self.arrival_radius_m) and 0.0 <= self.arrival_radius_m <= 100.0):
+            raise ValueError(
+                f"arrival radius must be in [0, 100] m (got {self.arrival_radius_m!r})"
+            )
+        sm = self.smoothing
+        if sm.mode == "error":
+            check_band_widths(self.table, sm.distance_band_m, math.radians(sm.angle_band_deg))
+        elif sm.mode == "time":
+            if not (math.isfinite(sm.window_s) and 0.0 < sm.window_s <= 60.0):
+                raise ValueError(f"smoothing window must be in (0, 60] s (got {sm.window_s!r})")
+        elif sm.mode != "none":
+            raise ValueError(f"unknown smoothing {sm.mode!r}: use error or time")
 
     @property
     def smoothing_code(self) -> int:
-        return {"none": L.SMOOTH_NONE, "error": L.SMOOTH_ERROR, "time": L.SMOOTH_TIME}[
-            self.smoothing
-        ]
+        return _SMOOTHING_CODES[self.smoothing.mode]
 
 
-def traditional_pid(gains: Gains6 = TRADITIONAL_GAINS) -> ControllerSpec:
-    return ControllerSpec("pid", L.CTRL_PID, RuleTable.single_rule(gains, "fixed"), gains)
+def traditional_pid(
+    gains: Gains6 = TRADITIONAL_GAINS, arrival_radius_m: float = 0.0
+) -> ControllerSpec:
+    return ControllerSpec("pid", L.CTRL_PID, RuleTable.single_rule(gains, "fixed"), gains,
+                          arrival_radius_m=arrival_radius_m)  # fmt: skip
 
 
-def expert(table: RuleTable) -> ControllerSpec:
-    return ControllerSpec("expert", L.CTRL_EXPERT, table)
+def expert(table: RuleTable, arrival_radius_m: float = 0.0) -> ControllerSpec:
+    return ControllerSpec("expert", L.CTRL_EXPERT, table, arrival_radius_m=arrival_radius_m)
 
 
 def expert_smooth(
-    table: RuleTable,
-    smoothing: str = "error",
-    distance_band_m: float = 1.0,
-    angle_band_deg: float = 20.0,
-    window_s: float = 0.5,
+    table: RuleTable, smoothing: Smoothing | None = None, arrival_radius_m: float = 0.0
 ) -> ControllerSpec:
-    return ControllerSpec("expert-smooth", L.CTRL_EXPERT, table, smoothing=smoothing,
-                          distance_band_m=distance_band_m, angle_band_deg=angle_band_deg,
-                          window_s=window_s)  # fmt: skip
+    return ControllerSpec("expert-smooth", L.CTRL_EXPERT, table, smoothing=smoothing or Smoothing(),
+                          arrival_radius_m=arrival_radius_m)  # fmt: skip
 
 
 def make_controller(
@@ -90,16 +103,14 @@ def make_controller(
     table: RuleTable,
     *,
     gains: Gains6 = TRADITIONAL_GAINS,
-    smoothing: str = "error",
-    distance_band_m: float = 1.0,
-    angle_band_deg: float = 20.0,
-    window_s: float = 0.5,
+    smoothing: Smoothing | None = None,
+    arrival_radius_m: float = 0.0,
 ) -> ControllerSpec:
     """A controller by its command-line name."""
     if name == "pid":
-        return traditional_pid(gains)
+        return traditional_pid(gains, arrival_radius_m)
     if name == "expert":
-        return expert(table)
+        return expert(table, arrival_radius_m)
     if name == "expert-smooth":
-        return expert_smooth(table, smoothing, distance_band_m, angle_band_deg, window_s)
+        return expert_smooth(table, smoothing, arrival_radius_m)
     raise ValueError(f"unknown controller {name!r}: use one of {', '.join(CONTROLLER_NAMES)}")

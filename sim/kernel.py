@@ -1,65 +1,80 @@
-"""The step function: every mode of the lab (a browser's live run, a batch experiment, a sweep)
-advances the world through `advance`, over arrays of N robots (N = 1 for one simulation).
+"""The step function: every mode of the lab (a browser's live run, a batch experiment, a sweep,
+a tuning run) advances the world through it, over arrays of N robots (N = 1 for one simulation).
 
 One control period of one robot: the UAV's reference point -> measured poses -> tracking errors
-(eq. 6-11) -> rule match and gains (kb.inference), smoothed -> two PID channels (eq. 13, 14) ->
-delayed commands -> the driver -> wheel loop -> eq. (5) -> the next pose; beside it the online
-metrics and, when asked, one record row. Columns are named in `sim.layout`.
+(eq. 6-11) -> rule match and gains, smoothed (`sim.expert`) -> two PID channels (eq. 13, 14;
+`sim.pid`) -> delayed commands -> the driver -> wheel loop -> eq. (5) (`sim.vehicle`) -> the
+next pose; beside it the online metrics (`sim.metrics`) and, when asked, one record row.
+Columns are named in `sim.layout`.
 
-Compiled with numba: `advance_serial` steps all robots on one core, `advance_parallel` spreads
-chunks of robots over the cores; both run this one compiled function, and a robot's arithmetic
-never depends on the others, so they agree bit for bit.
+Every robot has its own clock (`World.clock`, control periods done) and is advanced by its own
+number of periods (`todo`; 0 for a paused or finished robot), so robots start, pause and end
+at their own times in one call. Compiled with numba: `advance_serial` steps all robots on one
+core, `advance_parallel` spreads chunks of robots over the cores; both run this one compiled
+function, a robot's arithmetic never depends on the others, so they agree bit for bit. Both
+release the GIL.
 """
 
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit, prange
 
-from kb.inference import blend_gains, wrap_angle
 from sim import layout as L
 from sim import metrics
+from sim.expert import blend_gains, time_smooth, wrap_angle
 from sim.noise import STREAM_FLOOR, STREAM_POSE, STREAM_TARGET, STREAM_YAW, normal_pair
 from sim.pid import pid_step
 from sim.target import target_position
 from sim.vehicle import move, wheel_loop, wheel_setpoints
 
 
-def _advance_range(
-    lo: int,
-    hi: int,
-    state: np.ndarray,
-    fp: np.ndarray,
-    ip: np.ndarray,
-    kb_dthr: np.ndarray,
-    kb_dabove: np.ndarray,
-    kb_nd: np.ndarray,
-    kb_athr: np.ndarray,
-    kb_aabove: np.ndarray,
-    kb_na: np.ndarray,
-    kb_gains: np.ndarray,
-    tbl_t: np.ndarray,
-    tbl_x: np.ndarray,
-    tbl_y: np.ndarray,
-    dt: float,
-    k0: int,
-    n_steps: int,
-    rec: np.ndarray,
-    scratch: np.ndarray,
-) -> None:
-    """Advance robots lo..hi-1 by n_steps control periods of dt [s], from global step k0.
+class World(NamedTuple):
+    """Everything the kernel reads and writes, for N robots (one row each) and the pools they
+    share. state/clock are updated in place; the rest is read only.
 
-    state [N, N_STATE] is updated in place; fp [N, N_PARAM] and ip [N, N_IPARAM] are the
-    robots' parameters; kb_* the packed rule tables; tbl_* the packed recorded trajectories;
-    rec [N, n_steps, N_REC] receives one row per period, or has shape [N, 0, N_REC] for none.
+    state [N, N_STATE] f8, fp [N, N_PARAM] f8, ip [N, N_IPARAM] i8, clock [N] i8;
+    kb_*: the rule-table pool, K tables padded to one shape: thresholds [K, T] with their sides
+    (bool) and counts [K], gains [K, rows, cols, 6]; tbl_*: the packed recorded trajectories."""
+
+    state: np.ndarray
+    fp: np.ndarray
+    ip: np.ndarray
+    clock: np.ndarray
+    kb_dthr: np.ndarray
+    kb_dabove: np.ndarray
+    kb_nd: np.ndarray
+    kb_athr: np.ndarray
+    kb_aabove: np.ndarray
+    kb_na: np.ndarray
+    kb_gains: np.ndarray
+    tbl_t: np.ndarray
+    tbl_x: np.ndarray
+    tbl_y: np.ndarray
+
+
+def _advance_range(
+    lo: int, hi: int, world: World, dt: float, todo: np.ndarray, rec: np.ndarray,
+    scratch: np.ndarray,
+) -> None:  # fmt: skip
+    """Advance robots lo..hi-1, robot n by todo[n] control periods of dt [s] from its clock.
+
+    rec [N, max(todo), N_REC] receives one row per period, or has shape [N, 0, N_REC] for none.
     scratch: (14,) work space. Compiled without reference counting (_nrt=False): the
     increments and decrements of array views between inlined helpers otherwise cost more
     than the arithmetic of a step.
     """
+    (state, fp, ip, clock, kb_dthr, kb_dabove, kb_nd, kb_athr, kb_aabove, kb_na, kb_gains,
+     tbl_t, tbl_x, tbl_y) = world  # fmt: skip
     record = rec.shape[1] > 0
     for n in range(lo, hi):
+        n_steps = todo[n]
+        if n_steps <= 0:
+            continue
+        k0 = clock[n]
         st = state[n]
         p = fp[n]
         q = ip[n]
@@ -71,7 +86,6 @@ def _advance_range(
         aabove = kb_aabove[kb]
         na = kb_na[kb]
         gtab = kb_gains[kb]
-        ncols = na + 1
         ctrl = q[L.I_CTRL]
         smooth = q[L.I_SMOOTH]
         seed = q[L.I_SEED]
@@ -109,6 +123,7 @@ def _advance_range(
         tol = p[L.P_TOL]
         ss_from = p[L.P_SS_FROM]
         head_step = p[L.P_HEAD_VMIN] * dt
+        arrive = p[L.P_ARRIVE]
 
         x = st[L.S_X]
         y = st[L.S_Y]
@@ -128,6 +143,11 @@ def _advance_range(
         ts_l = st[L.S_TS_L]
         ts_a = st[L.S_TS_A]
         ts_age = st[L.S_TS_AGE]
+        pg_kp_l = st[L.S_PG_KP_L]
+        pg_kd_l = st[L.S_PG_KD_L]
+        pg_kp_a = st[L.S_PG_KP_A]
+        pg_kd_a = st[L.S_PG_KD_A]
+        ea_held = st[L.S_EA_HELD]
         mx = st[L.S_MX]
         my = st[L.S_MY]
         myaw = st[L.S_MYAW]
@@ -174,6 +194,16 @@ def _advance_range(
             ye = mty - my
             e_l = math.sqrt(xe * xe + ye * ye)
             e_a = wrap_angle(math.atan2(ye, xe) - myaw)
+            # Inside the arrival radius the bearing is meaningless: the heading channel sees
+            # no error and the rule match keeps the last |e_a| measured outside it.
+            inside = e_l < arrive
+            e_a_ctl = e_a
+            abs_e_a = abs(e_a)
+            if inside:
+                e_a_ctl = 0.0
+                abs_e_a = ea_held
+            else:
+                ea_held = abs_e_a
 
             # Gains: fixed, or inferred from the rule table (error-domain smoothing inside).
             if ctrl == L.CTRL_PID:
@@ -185,58 +215,46 @@ def _advance_range(
                     cub[i] = 0.0
             else:
                 rule, share = blend_gains(
-                    e_l, abs(e_a), dthr, dabove, nd, athr, aabove, na, gtab, half_l, half_a, g, cub
+                    e_l, abs_e_a, dthr, dabove, nd, athr, aabove, na, gtab, half_l, half_a, g, cub
                 )
+            switched = has_prev & (rule != rule_prev)
 
             # Two PID channels, eq. (13) and (14).
             de_l = e_l - el_prev
-            de_a = wrap_angle(e_a - ea_prev)
+            de_a = 0.0 if inside else wrap_angle(e_a - ea_prev)
             u_l, p_l, integ_l, d_l, df_l = pid_step(
                 e_l, de_l, has_prev, integ_l, df_l, g[3], g[4], g[5], dt, inv_dt, alpha_d, lim_l
             )
             u_a, p_a, integ_a, d_a, df_a = pid_step(
-                e_a, de_a, has_prev, integ_a, df_a, g[0], g[1], g[2], dt, inv_dt, alpha_d, lim_a
-            )
+                e_a_ctl, de_a, has_prev, integ_a, df_a, g[0], g[1], g[2], dt, inv_dt, alpha_d,
+                lim_a,
+            )  # fmt: skip
+            raw_l = u_l
+            raw_a = u_a
 
-            # Time-domain smoothing: at a switch the output continues from what the old rule
-            # gives now and joins the new rule's output along a cubic over `window` seconds.
+            # Time-domain smoothing: from the old rule's output to the new one's over `window`.
             if smooth == L.SMOOTH_TIME:
-                if has_prev & (rule != rule_prev):
-                    r0 = rule_prev // ncols
-                    c0 = rule_prev % ncols
-                    fade = 0.0
-                    if ts_age < window:
-                        z = ts_age / window
-                        fade = 1.0 - z * z * (3.0 - 2.0 * z)
-                    old_l = gtab[r0, c0, 3] * e_l + integ_l + gtab[r0, c0, 5] * df_l + ts_l * fade
-                    old_a = gtab[r0, c0, 0] * e_a + integ_a + gtab[r0, c0, 2] * df_a + ts_a * fade
-                    ts_l = min(max(old_l, -lim_l), lim_l) - u_l
-                    ts_a = min(max(old_a, -lim_a), lim_a) - u_a
-                    ts_age = 0.0
-                elif has_prev:
-                    ts_age += dt
-                for i in range(8):
-                    cub[i] = 0.0
-                share = 1.0
-                if ts_age < window:
-                    z = ts_age / window
-                    share = z * z * (3.0 - 2.0 * z)
-                    u_l = min(max(u_l + ts_l * (1.0 - share), -lim_l), lim_l)
-                    u_a = min(max(u_a + ts_a * (1.0 - share), -lim_a), lim_a)
-                    w3 = window * window * window
-                    cub[0] = 2.0 * ts_l / w3
-                    cub[1] = -3.0 * ts_l / (window * window)
-                    cub[3] = ts_l
-                    cub[4] = 2.0 * ts_a / w3
-                    cub[5] = -3.0 * ts_a / (window * window)
-                    cub[7] = ts_a
+                u_l, u_a, ts_l, ts_a, ts_age, share = time_smooth(
+                    switched, has_prev, e_l, e_a_ctl, integ_l, integ_a, df_l, df_a, pg_kp_l,
+                    pg_kd_l, pg_kp_a, pg_kd_a, u_l, u_a, ts_l, ts_a, ts_age, window, dt, lim_l,
+                    lim_a, cub,
+                )  # fmt: skip
+                pg_kp_l = g[3]
+                pg_kd_l = g[5]
+                pg_kp_a = g[0]
+                pg_kd_a = g[2]
 
             # Online metrics, on the true pose against the reference point (sim.metrics).
             m, cross, along = metrics.update(m, t, x, y, tx, ty, u_l, u_a, ul_prev, ua_prev,
-                                             rule, rule_prev, has_prev, tol, ss_from,
+                                             switched, has_prev, tol, ss_from,
                                              head_step)  # fmt: skip
 
             if record:
+                if smooth == L.SMOOTH_ERROR:
+                    # Without smoothing: the hard rule's own gains on the same PID state.
+                    hg = gtab[rule // (na + 1), rule % (na + 1)]
+                    raw_l = min(max(hg[3] * e_l + integ_l + hg[5] * df_l, -lim_l), lim_l)
+                    raw_a = min(max(hg[0] * e_a_ctl + integ_a + hg[2] * df_a, -lim_a), lim_a)
                 r = rec[n, s]
                 r[L.R_T] = t
                 r[L.R_X] = x
@@ -266,9 +284,12 @@ def _advance_range(
                 r[L.R_WL] = wl
                 r[L.R_CROSS] = cross
                 r[L.R_ALONG] = along
+                r[L.R_UL_RAW] = raw_l
+                r[L.R_UA_RAW] = raw_a
 
             el_prev = e_l
-            ea_prev = e_a
+            if not inside:
+                ea_prev = e_a
             has_prev = True
             rule_prev = rule
             ul_prev = u_l
@@ -286,7 +307,9 @@ def _advance_range(
                 st[slot + 1] = u_a
                 st[L.S_LAT_HEAD] = (head + 1) % latency
 
-            # The driver and the vehicle, eq. (5).
+            # The driver and the vehicle, eq. (5): the wheel loop sets each wheel's speed at
+            # the start of a substep and it holds over the substep; the body moves along the
+            # exact arc of that constant twist.
             wr_set, wl_set = wheel_setpoints(
                 cmd_l, cmd_a, scale, v_max, w_max, radius, track, wheel_max
             )
@@ -304,6 +327,7 @@ def _advance_range(
                 x, y, yaw = move(x, y, yaw, v, omega, h)
                 m_path += abs(v) * h
 
+        clock[n] = k0 + n_steps
         st[L.S_X] = x
         st[L.S_Y] = y
         st[L.S_YAW] = yaw
@@ -322,6 +346,11 @@ def _advance_range(
         st[L.S_TS_L] = ts_l
         st[L.S_TS_A] = ts_a
         st[L.S_TS_AGE] = ts_age
+        st[L.S_PG_KP_L] = pg_kp_l
+        st[L.S_PG_KD_L] = pg_kd_l
+        st[L.S_PG_KP_A] = pg_kp_a
+        st[L.S_PG_KD_A] = pg_kd_a
+        st[L.S_EA_HELD] = ea_held
         st[L.S_MX] = mx
         st[L.S_MY] = my
         st[L.S_MYAW] = myaw
@@ -331,31 +360,26 @@ def _advance_range(
         metrics.store(st, m)
 
 
-_advance_range_jit = njit(cache=True, _nrt=False)(_advance_range)  # type: ignore[call-overload]
+_advance_range_jit = njit(cache=True, nogil=True, _nrt=False)(_advance_range)  # type: ignore[call-overload]
 CHUNK_ROBOTS = 64
+SCRATCH = 14
 
 
-@njit(cache=True)
-def advance_serial(state, fp, ip, kb_dthr, kb_dabove, kb_nd, kb_athr, kb_aabove, kb_na,
-                   kb_gains, tbl_t, tbl_x, tbl_y, dt, k0, n_steps, rec):  # fmt: skip
+@njit(cache=True, nogil=True)
+def advance_serial(world, dt, todo, rec):  # fmt: skip
     """Every robot, on one core."""
-    scratch = np.empty(14)
-    _advance_range_jit(0, state.shape[0], state, fp, ip, kb_dthr, kb_dabove, kb_nd, kb_athr,
-                       kb_aabove, kb_na, kb_gains, tbl_t, tbl_x, tbl_y, dt, k0, n_steps, rec,
-                       scratch)  # fmt: skip
+    scratch = np.empty(SCRATCH)
+    _advance_range_jit(0, world.state.shape[0], world, dt, todo, rec, scratch)
 
 
-@njit(cache=True, parallel=True)
-def advance_parallel(state, fp, ip, kb_dthr, kb_dabove, kb_nd, kb_athr, kb_aabove, kb_na,
-                     kb_gains, tbl_t, tbl_x, tbl_y, dt, k0, n_steps, rec):  # fmt: skip
+@njit(cache=True, nogil=True, parallel=True)
+def advance_parallel(world, dt, todo, rec):  # fmt: skip
     """Every robot, chunks of CHUNK_ROBOTS spread over the cores. The loop body is the serial
     build of the same function: numba's parallel outlining optimises a loop body less well."""
-    n = state.shape[0]
+    n = world.state.shape[0]
     n_chunks = (n + CHUNK_ROBOTS - 1) // CHUNK_ROBOTS
-    scratch = np.empty((n_chunks, 14))
+    scratch = np.empty((n_chunks, SCRATCH))
     for c in prange(n_chunks):
         lo = c * CHUNK_ROBOTS
         hi = min(lo + CHUNK_ROBOTS, n)
-        _advance_range_jit(lo, hi, state, fp, ip, kb_dthr, kb_dabove, kb_nd, kb_athr,
-                           kb_aabove, kb_na, kb_gains, tbl_t, tbl_x, tbl_y, dt, k0, n_steps,
-                           rec, scratch[c])  # fmt: skip
+        _advance_range_jit(lo, hi, world, dt, todo, rec, scratch[c])

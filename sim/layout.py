@@ -47,11 +47,18 @@ S_SWITCHES = 37
 S_SUM_DIST = 38
 S_SIDE0 = 39  # side of the UAV's track the UGV was on when the UAV first moved (2: not yet)
 S_MAX_OVER = 40
+S_MAX_SW_JUMP_L = 41  # largest jump of u_linear in a period where the rule changed
+S_MAX_SW_JUMP_A = 42
 M_FIRST = S_HX
-M_COUNT = 18
-S_PATH = 41  # distance travelled [m]
-S_LAT_HEAD = 42  # ring buffer of delayed commands: write index
-S_LAT_BUF = 43  # then MAX_LATENCY_STEPS pairs (u_linear, u_angular)
+M_COUNT = 20
+S_PATH = 43  # distance travelled [m]
+S_PG_KP_L = 44  # gains in force at the previous period (time-domain smoothing needs the old
+S_PG_KD_L = 45  # rule's kp and kd; kept here, not as an index into a table that may change)
+S_PG_KP_A = 46
+S_PG_KD_A = 47
+S_EA_HELD = 48  # |e_a| the rule match reads while inside the arrival radius
+S_LAT_HEAD = 49  # ring buffer of delayed commands: write index
+S_LAT_BUF = 50  # then MAX_LATENCY_STEPS pairs (u_linear, u_angular)
 MAX_LATENCY_STEPS = 32
 N_STATE = S_LAT_BUF + 2 * MAX_LATENCY_STEPS
 
@@ -80,7 +87,8 @@ P_OFF_Y = 25
 P_TOL = 26  # metrics: settling tolerance [m]
 P_SS_FROM = 27  # metrics: steady-state window starts at this time [s]
 P_HEAD_VMIN = 28  # metrics: UAV speed above which its forward axis is updated [m/s]
-P_TGT0 = 29  # target parameters (sim.target)
+P_ARRIVE = 29  # arrival radius [m]: inside it the heading command holds still (0: off)
+P_TGT0 = 30  # target parameters (sim.target)
 N_TGT = 16
 N_PARAM = P_TGT0 + N_TGT
 
@@ -111,6 +119,7 @@ REC_FIELDS = (
     "cubic_l_a", "cubic_l_b", "cubic_l_c", "cubic_l_d",
     "cubic_a_a", "cubic_a_b", "cubic_a_c", "cubic_a_d",
     "v", "omega", "wheel_r", "wheel_l", "cross_track", "along_track",
+    "u_linear_raw", "u_angular_raw",
 )  # fmt: skip
 R_T = 0
 R_X = 1
@@ -133,4 +142,6 @@ R_WR = 34
 R_WL = 35
 R_CROSS = 36
 R_ALONG = 37
+R_UL_RAW = 38  # the commands as they would be without smoothing (hard rule's gains / no fade)
+R_UA_RAW = 39
 N_REC = len(REC_FIELDS)

@@ -27,6 +27,9 @@ Then, over the run (every control period counts once):
   time (and then stays in it to the end); null if the run ends outside the band.
 - max_control_jump: the largest change of each command between two consecutive control
   periods, in command units ({"linear": .., "angular": ..}).
+- max_switch_jump: the same, over the control periods in which the rule in force changed
+  (for error-domain smoothing the dominant rule, which is the hard match): the jump at rule
+  switches that the paper's smoothing is about ({"linear": .., "angular": ..}; 0 without switches).
 - rule_switches: how often the rule matched in the knowledge base changed between periods.
 
 Extra: peak_deviation_m (max of c), max_lead_m (max(0, max of a): how far the UGV ever got
@@ -65,6 +68,7 @@ class Metrics:
     steady_state_deviation_m: float | None
     time_cost_s: float | None
     max_control_jump: dict[str, float]
+    max_switch_jump: dict[str, float]
     rule_switches: int
     peak_deviation_m: float
     max_lead_m: float
@@ -102,6 +106,10 @@ def finalize(state_row: np.ndarray, dt: float, t0: float = 0.0) -> Metrics:
             "linear": float(state_row[L.S_MAX_JUMP_L]),
             "angular": float(state_row[L.S_MAX_JUMP_A]),
         },
+        max_switch_jump={
+            "linear": float(state_row[L.S_MAX_SW_JUMP_L]),
+            "angular": float(state_row[L.S_MAX_SW_JUMP_A]),
+        },
         rule_switches=int(state_row[L.S_SWITCHES]),
         peak_deviation_m=float(state_row[L.S_MAX_CROSS]),
         max_lead_m=float(state_row[L.S_MAX_ALONG]),
@@ -112,16 +120,48 @@ def finalize(state_row: np.ndarray, dt: float, t0: float = 0.0) -> Metrics:
     )
 
 
+METRIC_COLUMNS = (
+    "average_deviation_m", "overshoot_m", "steady_state_deviation_m", "time_cost_s",
+    "max_control_jump_linear", "max_control_jump_angular", "max_switch_jump_linear",
+    "max_switch_jump_angular", "rule_switches", "peak_deviation_m", "max_lead_m",
+    "final_distance_m", "average_distance_m", "path_length_m", "duration_s",
+)  # fmt: skip
+"""Columns of `finalize_array`: the Metrics fields, the jump dicts flattened; None is NaN."""
+
+
+def finalize_array(state: np.ndarray, dt: float) -> np.ndarray:
+    """`finalize` for many robots at once: state [N, N_STATE] -> [N, len(METRIC_COLUMNS)]."""
+    n = state[:, L.S_N]
+    if np.any(n < 1):
+        raise ValueError("no control period has run yet for some robot")
+    t_last = (n - 1.0) * dt
+    n_ss = state[:, L.S_N_SS]
+    last_out = state[:, L.S_LAST_OUT_T]
+    time_cost = np.where(last_out < 0.0, 0.0, last_out + dt)
+    time_cost[last_out >= t_last - 0.5 * dt] = np.nan
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ss = np.where(n_ss > 0, state[:, L.S_SUM_SS_CROSS] / n_ss, np.nan)
+        final = np.where(n_ss > 0, state[:, L.S_SUM_SS_DIST] / n_ss, np.nan)
+    over = np.where(state[:, L.S_SIDE0] == 2.0, state[:, L.S_MAX_CROSS], state[:, L.S_MAX_OVER])
+    cols = (state[:, L.S_SUM_CROSS] / n, over, ss, time_cost, state[:, L.S_MAX_JUMP_L],
+            state[:, L.S_MAX_JUMP_A], state[:, L.S_MAX_SW_JUMP_L], state[:, L.S_MAX_SW_JUMP_A],
+            state[:, L.S_SWITCHES], state[:, L.S_MAX_CROSS], state[:, L.S_MAX_ALONG], final,
+            state[:, L.S_SUM_DIST] / n, state[:, L.S_PATH], n * dt)  # fmt: skip
+    return np.column_stack(cols)
+
+
 @njit(cache=True, inline="always")
-def update(m, t, x, y, tx, ty, u_l, u_a, ul_prev, ua_prev, rule, rule_prev, has_prev, tol,
-           ss_from, head_step):  # fmt: skip
+def update(m, t, x, y, tx, ty, u_l, u_a, ul_prev, ua_prev, switched, has_prev, tol, ss_from,
+           head_step):  # fmt: skip
     """One control period of the online metrics.
 
     m: the M_COUNT accumulators in the order of the state columns from S_HX; (x, y) the UGV's
     true position and (tx, ty) the reference point at time t; u_* the commands of this and the
-    previous period. Returns (m', cross-track deviation, along-track lead)."""
+    previous period; switched: the rule in force changed at this period. Returns (m',
+    cross-track deviation, along-track lead)."""
     (hx, hy, ptx, pty, sum_cross, n, max_along, max_cross, sum_ss_cross, n_ss, sum_ss_dist,
-     last_out, jump_l, jump_a, switches, sum_dist, side0, max_over) = m  # fmt: skip
+     last_out, jump_l, jump_a, switches, sum_dist, side0, max_over, sw_jump_l,
+     sw_jump_a) = m  # fmt: skip
     moved = False
     if n > 0.0:
         mdx = tx - ptx
@@ -152,13 +192,18 @@ def update(m, t, x, y, tx, ty, u_l, u_a, ul_prev, ua_prev, rule, rule_prev, has_
     if dist > tol:
         last_out = t
     if has_prev:
-        jump_l = max(jump_l, abs(u_l - ul_prev))
-        jump_a = max(jump_a, abs(u_a - ua_prev))
-        if rule != rule_prev:
+        dl = abs(u_l - ul_prev)
+        da = abs(u_a - ua_prev)
+        jump_l = max(jump_l, dl)
+        jump_a = max(jump_a, da)
+        if switched:
             switches += 1.0
+            sw_jump_l = max(sw_jump_l, dl)
+            sw_jump_a = max(sw_jump_a, da)
     m = (hx, hy, tx, ty, sum_cross + cross, n + 1.0, max(max_along, along),
          max(max_cross, cross), sum_ss_cross, n_ss, sum_ss_dist, last_out, jump_l, jump_a,
-         switches, sum_dist + dist, side0, max(max_over, over))  # fmt: skip
+         switches, sum_dist + dist, side0, max(max_over, over), sw_jump_l,
+         sw_jump_a)  # fmt: skip
     return m, cross, along
 
 
@@ -168,7 +213,8 @@ def load(st):
     o = L.M_FIRST
     return (st[o], st[o + 1], st[o + 2], st[o + 3], st[o + 4], st[o + 5], st[o + 6],
             st[o + 7], st[o + 8], st[o + 9], st[o + 10], st[o + 11], st[o + 12], st[o + 13],
-            st[o + 14], st[o + 15], st[o + 16], st[o + 17])  # fmt: skip
+            st[o + 14], st[o + 15], st[o + 16], st[o + 17], st[o + 18],
+            st[o + 19])  # fmt: skip
 
 
 @njit(cache=True, inline="always")
@@ -195,8 +241,9 @@ def _evaluate(row, t, x, y, tx, ty, u_l, u_a, rule, tol, ss_from, head_step):  #
     for k in range(t.shape[0]):
         has_prev = k > 0
         j = k - 1 if has_prev else 0
+        switched = has_prev & (rule[k] != rule[j])
         m, _c, _a = update(m, t[k], x[k], y[k], tx[k], ty[k], u_l[k], u_a[k], u_l[j], u_a[j],
-                           rule[k], rule[j], has_prev, tol, ss_from, head_step)  # fmt: skip
+                           switched, has_prev, tol, ss_from, head_step)  # fmt: skip
         if has_prev:
             path += math.sqrt((x[k] - x[j]) ** 2 + (y[k] - y[j]) ** 2)
     store(row, m)

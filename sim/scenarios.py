@@ -1,7 +1,8 @@
 """A run described in the words of a person: which scenario, which controller, which knobs.
 
-`RunSpec` is what the command line (and later the web app) fills in; `build_case` turns it
-into the `Case` the engine runs. Defaults are the documented defaults of the lab.
+`RunSpec` is the flat form the command line and the web app fill in (their options are derived
+from it, see `app.options`); `build_case` turns it into the `Case` the engine runs. Its
+defaults are read from the dataclasses that own them, not written again here.
 """
 
 from __future__ import annotations
@@ -9,14 +10,15 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from kb.table import RuleTable
-from sim.controllers import TRADITIONAL_GAINS, Gains6, make_controller
+from sim.controllers import TRADITIONAL_GAINS, Gains6, Smoothing, make_controller
 from sim.engine import DEFAULT_DT_S, Case, NoiseParams
+from sim.expert import RuleTable
 from sim.metrics import MetricParams
 from sim.target import TGT_TABLE, TargetSpec, resolve
 from sim.vehicle import VehicleParams
 
 DEFAULT_DURATION_S = 20.0
+_SMOOTHING = Smoothing()
 
 
 @dataclass(frozen=True)
@@ -28,14 +30,20 @@ class RunSpec:
     start: tuple[float, float, float] = (0.0, 0.0, 0.0)  # x [m], y [m], yaw [deg]
     formation_offset_m: tuple[float, float] = (0.0, 0.0)
     dt_s: float = DEFAULT_DT_S
-    smoothing: str = "error"
-    distance_band_m: float = 1.0
-    angle_band_deg: float = 20.0
-    window_s: float = 0.5
+    smoothing: str = _SMOOTHING.mode
+    distance_band_m: float = _SMOOTHING.distance_band_m
+    angle_band_deg: float = _SMOOTHING.angle_band_deg
+    window_s: float = _SMOOTHING.window_s
     pid_gains: Gains6 = TRADITIONAL_GAINS
+    arrival_radius_m: float = 0.0
+    substeps: int = 1
     vehicle: VehicleParams = field(default_factory=VehicleParams)
     noise: NoiseParams = field(default_factory=NoiseParams)
     metrics: MetricParams = field(default_factory=MetricParams)
+
+    @property
+    def smoothing_params(self) -> Smoothing:
+        return Smoothing(self.smoothing, self.distance_band_m, self.angle_band_deg, self.window_s)
 
 
 def duration_for(target: TargetSpec, spec: RunSpec) -> float:
@@ -50,14 +58,14 @@ def build_case(spec: RunSpec, table: RuleTable, target: TargetSpec | None = None
     """The Case for a spec; raises ValueError (or ScenarioError) with a message for a person."""
     tgt = target if target is not None else resolve(spec.scenario, spec.seed)
     ctl = make_controller(spec.controller, table, gains=spec.pid_gains,
-                          smoothing=spec.smoothing, distance_band_m=spec.distance_band_m,
-                          angle_band_deg=spec.angle_band_deg, window_s=spec.window_s)  # fmt: skip
+                          smoothing=spec.smoothing_params,
+                          arrival_radius_m=spec.arrival_radius_m)  # fmt: skip
     x, y, yaw_deg = spec.start
     case = Case(
         target=tgt, controller=ctl, vehicle=spec.vehicle, noise=spec.noise,
         metrics=spec.metrics, start=(x, y, math.radians(yaw_deg)),
         formation_offset_m=spec.formation_offset_m, seed=spec.seed,
-        duration_s=duration_for(tgt, spec), dt_s=spec.dt_s,
+        duration_s=duration_for(tgt, spec), dt_s=spec.dt_s, substeps=spec.substeps,
     )  # fmt: skip
     case.validate()
     return case

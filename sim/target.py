@@ -9,10 +9,10 @@ point after its end. World frame: x forward of the UGV's default start pose, y t
 from __future__ import annotations
 
 import csv
-import io
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numba import njit
@@ -23,6 +23,7 @@ TGT_SEGMENT = 0  # from A towards B at a constant speed from t_start, then hover
 TGT_CIRCLE = 1  # constant speed on a circle
 TGT_SINES = 2  # smooth random motion: a sum of sines per axis, bounded
 TGT_TABLE = 3  # recorded trajectory, linear interpolation
+TGT_HOLD = 4  # a point set from outside between two steps (a UAV dragged by hand), held
 
 MAX_ABS_COORD_M = 1.0e4
 MAX_TIME_S = 1.0e6
@@ -72,6 +73,8 @@ def target_position(
     t: float,
 ) -> tuple[float, float]:
     """Ground position of the UAV at time t [s]. tp: the kind's parameters (N_TGT,)."""
+    if kind == TGT_HOLD:
+        return tp[0], tp[1]
     if kind == TGT_SEGMENT:
         ax, ay, bx, by, speed, t0 = tp[0], tp[1], tp[2], tp[3], tp[4], tp[5]
         dx = bx - ax
@@ -186,6 +189,15 @@ def random_motion(
     return TargetSpec(f"random:{seed}", TGT_SINES, tuple(params))
 
 
+def hold(x_m: float, y_m: float, name: str = "held") -> TargetSpec:
+    """The UAV held at a point (x, y) [m]: where a hand put it."""
+    if not (math.isfinite(x_m) and math.isfinite(y_m)):
+        raise ValueError("a held target's position must be finite")
+    if max(abs(x_m), abs(y_m)) > MAX_ABS_COORD_M:
+        raise ValueError(f"a held target's position must be within +-{MAX_ABS_COORD_M:g} m")
+    return TargetSpec(name, TGT_HOLD, (float(x_m), float(y_m)))
+
+
 # --- recorded trajectories -----------------------------------------------------------------
 
 
@@ -196,12 +208,20 @@ def _bad(path: str, line_no: int | None, problem: str) -> ScenarioError:
 
 def parse_trajectory_csv(text: str, source: str) -> TargetSpec:
     """Parse a recorded UAV trajectory: a header naming t, x, y (z optional), then rows of
-    finite numbers with strictly increasing t. Raise ScenarioError naming the line."""
+    finite numbers with strictly increasing t. Lines may end in LF, CRLF or CR. Raise
+    ScenarioError naming the line."""
     if not text.strip():
         raise _bad(source, None, "the file is empty")
     if "\x00" in text:
         raise _bad(source, None, "not a CSV file (binary content)")
-    reader = csv.reader(io.StringIO(text))
+    reader = csv.reader(text.splitlines())
+    try:
+        return _parse_rows(reader, source)
+    except csv.Error as exc:
+        raise _bad(source, reader.line_num, f"not a CSV file ({exc})") from None
+
+
+def _parse_rows(reader: Any, source: str) -> TargetSpec:
     header: list[str] | None = None
     header_line = 0
     for row in reader:

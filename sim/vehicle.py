@@ -4,7 +4,9 @@ The expert PID's commands (u_linear, u_angular) are control amounts. The driver 
 STM32) scales them into a body twist (`command_scale`), limits it, converts it to wheel-speed set
 points with the wheel radius and track, and holds them with its own wheel-speed loop: a
 first-order lag with a time constant and an acceleration limit, saturating at the wheel-speed
-limit. The wheel speeds then move the body by eq. (5), integrated at the heading's midpoint.
+limit. The loop is discrete at the physics substep: the speed it sets at the start of a
+substep holds over the substep (zero-order hold), and the body then moves by eq. (5) along the
+exact arc of that constant twist, so the pose carries no integration error of its own.
 """
 
 from __future__ import annotations
@@ -76,11 +78,19 @@ def wheel_loop(w: float, w_set: float, lag: float, max_dw: float) -> float:
 def move(
     x: float, y: float, yaw: float, v: float, omega: float, h: float
 ) -> tuple[float, float, float]:
-    """Eq. (4): advance the pose by h [s] at body speed v [m/s] and turn rate omega [rad/s],
-    heading taken at the substep's midpoint (second order)."""
-    mid = yaw + 0.5 * omega * h
-    x += v * h * math.cos(mid)
-    y += v * h * math.sin(mid)
+    """Eq. (4), exact for v [m/s] and omega [rad/s] constant over h [s]: the arc, i.e. the
+    chord of length v h sinc(omega h / 2) along the heading at the substep's midpoint (a
+    straight line of length v h when omega is 0)."""
+    half = 0.5 * omega * h
+    mid = yaw + half
+    if abs(half) < 0.1:  # sin(z)/z by its series: exact to machine precision for |z| < 0.1
+        z2 = half * half
+        f = 1.0 - z2 / 6.0 * (1.0 - z2 / 20.0 * (1.0 - z2 / 42.0 * (1.0 - z2 / 72.0)))
+    else:
+        f = math.sin(half) / half
+    step = v * h * f
+    x += step * math.cos(mid)
+    y += step * math.sin(mid)
     yaw += omega * h
     if yaw > math.pi:
         yaw -= 2.0 * math.pi

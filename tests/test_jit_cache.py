@@ -6,10 +6,10 @@ from sim._jit_cache import STAMP, drop_stale_cache
 
 
 def make_tree(tmp_path: Path) -> Path:
-    for d in ("sim", "kb", "sim/__pycache__"):
+    for d in ("sim", "sim/__pycache__"):
         (tmp_path / d).mkdir()
     (tmp_path / "sim" / "kernel.py").write_text("x = 1\n")
-    (tmp_path / "kb" / "inference.py").write_text("y = 1\n")
+    (tmp_path / "sim" / "expert.py").write_text("y = 1\n")
     return tmp_path
 
 
@@ -23,7 +23,7 @@ def test_a_change_in_an_inlined_source_drops_the_compiled_files(tmp_path, monkey
     (cache / "kernel.f-1.py311.nbi").write_text("fresh")
     assert not drop_stale_cache(root)  # same sources: kept
     assert (cache / "kernel.f-1.py311.nbi").exists()
-    (root / "kb" / "inference.py").write_text("y = 2\n")  # another file than the kernel's
+    (root / "sim" / "expert.py").write_text("y = 2\n")  # another file than the kernel's
     assert drop_stale_cache(root)
     assert not (cache / "kernel.f-1.py311.nbi").exists()
 

@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import kb
-from kb.inference import wrap_angle
+from sim.expert import wrap_angle
 
 TABLE = kb.default_document().to_table()
 finite = st.floats(allow_nan=False, allow_infinity=False, min_value=-1e9, max_value=1e9)

@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 
 import kb
-from kb.table import RuleTable
 from sim import controllers as C
 from sim import layout as L
 from sim import target
 from sim.engine import Batch, Case, NoiseParams, simulate
+from sim.expert import RuleTable
 
 TABLE = kb.default_document().to_table()
 NOISY = NoiseParams(pose_std_m=0.01, yaw_std_deg=1.0, measurement_rate_hz=25.0,
@@ -83,7 +83,7 @@ def test_noise_free_run_ignores_the_seed():
 def test_single_rule_knowledge_base_reproduces_the_traditional_pid(smoothing, scenario):
     gains = C.TRADITIONAL_GAINS
     one = RuleTable.single_rule(gains)
-    expert = replace(C.expert(one), smoothing=smoothing)
+    expert = replace(C.expert(one), smoothing=C.Smoothing(mode=smoothing))
     tgt = target.resolve(scenario, seed=5)
     pid_run = simulate(Case(tgt, C.traditional_pid(gains), noise=NOISY, seed=5, duration_s=10))
     exp_run = simulate(Case(tgt, expert, noise=NOISY, seed=5, duration_s=10))
@@ -143,6 +143,6 @@ def test_batch_rejects_mixed_control_periods_and_bad_cases():
     with pytest.raises(ValueError, match="latency"):
         Batch([rear_case(noise=NoiseParams(latency_s=5.0))])
     with pytest.raises(ValueError, match="angle band"):
-        Batch([rear_case(C.expert_smooth(TABLE, angle_band_deg=90.0))])
+        Batch([rear_case(C.expert_smooth(TABLE, C.Smoothing(angle_band_deg=90.0)))])
     with pytest.raises(ValueError, match="at least one"):
         Batch([])

@@ -49,7 +49,7 @@ def test_outside_every_band_no_cubic_is_in_force():
 
 
 def test_time_smoothing_moves_the_output_along_the_recorded_cubic():
-    ctl = C.expert_smooth(TABLE, smoothing="time", window_s=0.5)
+    ctl = C.expert_smooth(TABLE, C.Smoothing(mode="time", window_s=0.5))
     res = simulate(Case(target.rear(), ctl, duration_s=10.0))
     c = res.trace.columns
     switches = np.flatnonzero(np.diff(c["rule"]) != 0) + 1

@@ -42,8 +42,8 @@ from kb.document import (
     describe_validation_error,
     dump_document,
 )
-from kb.inference import infer, wrap_angle
 from kb.store import DEFAULT_KB_ID, StoredKnowledgeBase, VersionInfo
+from sim.expert import infer, wrap_angle
 
 router = APIRouter(prefix="/api/kbs", tags=["knowledge bases"], responses=COMMON_RESPONSES)
 
