@@ -148,6 +148,7 @@ def _advance_range(
         pg_kp_a = st[L.S_PG_KP_A]
         pg_kd_a = st[L.S_PG_KD_A]
         ea_held = st[L.S_EA_HELD]
+        inside = st[L.S_INSIDE] > 0.5
         mx = st[L.S_MX]
         my = st[L.S_MY]
         myaw = st[L.S_MYAW]
@@ -196,7 +197,7 @@ def _advance_range(
             e_a = wrap_angle(math.atan2(ye, xe) - myaw)
             # Inside the arrival radius the bearing is meaningless: the heading channel sees
             # no error and the rule match keeps the last |e_a| measured outside it.
-            inside = e_l < arrive
+            inside = e_l <= 2.0 * arrive if inside else e_l < arrive
             e_a_ctl = e_a
             abs_e_a = abs(e_a)
             if inside:
@@ -234,8 +235,19 @@ def _advance_range(
 
             # Time-domain smoothing: from the old rule's output to the new one's over `window`.
             if smooth == L.SMOOTH_TIME:
+                # A change of the gains in force starts a transition: a rule switch, or the
+                # same rule of a knowledge base swapped in between two steps.
+                regain = switched | (
+                    has_prev
+                    & (
+                        (g[3] != pg_kp_l)
+                        | (g[5] != pg_kd_l)
+                        | (g[0] != pg_kp_a)
+                        | (g[2] != pg_kd_a)
+                    )
+                )
                 u_l, u_a, ts_l, ts_a, ts_age, share = time_smooth(
-                    switched, has_prev, e_l, e_a_ctl, integ_l, integ_a, df_l, df_a, pg_kp_l,
+                    regain, has_prev, e_l, e_a_ctl, integ_l, integ_a, df_l, df_a, pg_kp_l,
                     pg_kd_l, pg_kp_a, pg_kd_a, u_l, u_a, ts_l, ts_a, ts_age, window, dt, lim_l,
                     lim_a, cub,
                 )  # fmt: skip
@@ -307,17 +319,19 @@ def _advance_range(
                 st[slot + 1] = u_a
                 st[L.S_LAT_HEAD] = (head + 1) % latency
 
-            # The driver and the vehicle, eq. (5): the wheel loop sets each wheel's speed at
-            # the start of a substep and it holds over the substep; the body moves along the
-            # exact arc of that constant twist.
+            # The driver and the vehicle, eq. (5): per substep the wheel loop moves each
+            # wheel's speed; the body moves along the exact arc of the twist of the mean wheel
+            # speeds over the substep (second order in the substep; tests measure the order).
             wr_set, wl_set = wheel_setpoints(
                 cmd_l, cmd_a, scale, v_max, w_max, radius, track, wheel_max
             )
             for sub in range(substeps):
+                wr0 = wr
+                wl0 = wl
                 wr = wheel_loop(wr, wr_set, lag, max_dw)
                 wl = wheel_loop(wl, wl_set, lag, max_dw)
-                gr = wr
-                gl = wl
+                gr = 0.5 * (wr0 + wr)
+                gl = 0.5 * (wl0 + wl)
                 if sig_floor > 0.0:
                     n1, n2 = normal_pair(seed, k, STREAM_FLOOR + 2 * sub)
                     gr *= 1.0 + sig_floor * n1
@@ -351,6 +365,7 @@ def _advance_range(
         st[L.S_PG_KP_A] = pg_kp_a
         st[L.S_PG_KD_A] = pg_kd_a
         st[L.S_EA_HELD] = ea_held
+        st[L.S_INSIDE] = 1.0 if inside else 0.0
         st[L.S_MX] = mx
         st[L.S_MY] = my
         st[L.S_MYAW] = myaw

@@ -57,8 +57,9 @@ S_PG_KD_L = 45  # rule's kp and kd; kept here, not as an index into a table that
 S_PG_KP_A = 46
 S_PG_KD_A = 47
 S_EA_HELD = 48  # |e_a| the rule match reads while inside the arrival radius
-S_LAT_HEAD = 49  # ring buffer of delayed commands: write index
-S_LAT_BUF = 50  # then MAX_LATENCY_STEPS pairs (u_linear, u_angular)
+S_INSIDE = 49  # 1 while inside the arrival radius (left beyond twice the radius)
+S_LAT_HEAD = 50  # ring buffer of delayed commands: write index
+S_LAT_BUF = 51  # then MAX_LATENCY_STEPS pairs (u_linear, u_angular)
 MAX_LATENCY_STEPS = 32
 N_STATE = S_LAT_BUF + 2 * MAX_LATENCY_STEPS
 
@@ -87,7 +88,8 @@ P_OFF_Y = 25
 P_TOL = 26  # metrics: settling tolerance [m]
 P_SS_FROM = 27  # metrics: steady-state window starts at this time [s]
 P_HEAD_VMIN = 28  # metrics: UAV speed above which its forward axis is updated [m/s]
-P_ARRIVE = 29  # arrival radius [m]: inside it the heading command holds still (0: off)
+P_ARRIVE = 29  # arrival radius [m]: inside it the heading command holds still (0: off);
+# entered below the radius, left beyond twice it, so that noise at the edge does not chatter
 P_TGT0 = 30  # target parameters (sim.target)
 N_TGT = 16
 N_PARAM = P_TGT0 + N_TGT

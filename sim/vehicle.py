@@ -4,9 +4,10 @@ The expert PID's commands (u_linear, u_angular) are control amounts. The driver 
 STM32) scales them into a body twist (`command_scale`), limits it, converts it to wheel-speed set
 points with the wheel radius and track, and holds them with its own wheel-speed loop: a
 first-order lag with a time constant and an acceleration limit, saturating at the wheel-speed
-limit. The loop is discrete at the physics substep: the speed it sets at the start of a
-substep holds over the substep (zero-order hold), and the body then moves by eq. (5) along the
-exact arc of that constant twist, so the pose carries no integration error of its own.
+limit, solved exactly at the physics substeps. Over a substep the body moves by eq. (5) along
+the exact arc of the twist of the wheels' mean speed over the substep (the mean of its start
+and end speeds): the scheme is second order in the substep, and the arc adds no error of its
+own (tests/test_sim_engine.py measures the order).
 """
 
 from __future__ import annotations

@@ -7,16 +7,24 @@ from sim import noise
 from sim.noise import normal_pair, uniform
 
 
-def test_streams_of_different_uses_do_not_overlap():
-    used = [
-        {noise.STREAM_POSE, noise.STREAM_POSE + 1},
-        {noise.STREAM_TARGET, noise.STREAM_TARGET + 1},
-        {noise.STREAM_YAW, noise.STREAM_YAW + 1},
-        {noise.STREAM_FLOOR + i for i in range(2 * 100)},
-    ]
-    everything = set().union(*used)
-    assert len(everything) == sum(len(u) for u in used)
-    assert max(everything) < noise.N_STREAMS
+def test_each_noise_source_draws_numbers_no_other_source_draws():
+    """A shared stream would hand two sources the same numbers (the yaw noise once read the
+    UAV's x noise): collect what each source draws at each step and look for repeats."""
+    sources = {
+        "pose": (noise.STREAM_POSE, 2),
+        "target": (noise.STREAM_TARGET, 2),
+        "yaw": (noise.STREAM_YAW, 1),
+        "floor": (noise.STREAM_FLOOR, 2 * 100),  # two wheels, up to 100 substeps
+    }
+    for seed in (0, 7):
+        for step in (0, 1, 999):
+            seen: dict[float, str] = {}
+            for name, (first, count) in sources.items():
+                for stream in range(first, first + count):
+                    assert stream < noise.N_STREAMS
+                    v = uniform(seed, step, stream)
+                    assert v not in seen, f"{name} draws what {seen.get(v)} draws"
+                    seen[v] = name
 
 
 def test_same_inputs_same_number_and_neighbours_differ():

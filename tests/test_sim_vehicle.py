@@ -79,3 +79,26 @@ def test_vehicle_params_are_validated(field, value):
 
     with pytest.raises(ValueError, match=field):
         replace(V, **{field: value}).validate()
+
+
+@pytest.mark.parametrize("turns", [0.25, 0.5, 1.0, 1.7])
+@pytest.mark.parametrize("omega", [1.0, -2.5])
+def test_move_follows_the_exact_arc_in_one_step(turns, omega):
+    """Constant v and omega: the pose after one step of any length is on the circle of
+    radius v / omega (closed form), not only in the limit of small steps."""
+    v, yaw0 = 0.7, 0.4
+    h = turns * 2 * math.pi / abs(omega)
+    x, y, yaw = move(1.0, -2.0, yaw0, v, omega, h)
+    r = v / omega
+    ex = 1.0 + r * (math.sin(yaw0 + omega * h) - math.sin(yaw0))
+    ey = -2.0 - r * (math.cos(yaw0 + omega * h) - math.cos(yaw0))
+    assert x == pytest.approx(ex, abs=1e-14) and y == pytest.approx(ey, abs=1e-14)
+    assert math.cos(yaw) == pytest.approx(math.cos(yaw0 + omega * h), abs=1e-14)
+
+
+def test_move_is_continuous_where_its_small_angle_series_takes_over():
+    # |omega h / 2| = 0.1 is where sin(z)/z switches from its series to the quotient
+    below = move(0.0, 0.0, 0.0, 1.0, 0.2 * (1 - 1e-12), 1.0)
+    above = move(0.0, 0.0, 0.0, 1.0, 0.2 * (1 + 1e-12), 1.0)
+    assert below[0] == pytest.approx(above[0], abs=1e-12)
+    assert below[1] == pytest.approx(above[1], abs=1e-12)

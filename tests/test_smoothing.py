@@ -85,7 +85,10 @@ def test_latency_delays_the_commands_by_whole_periods():
 def test_motion_capture_rate_holds_the_measured_errors_between_samples():
     case = Case(target.line(), C.traditional_pid(), duration_s=2.0,
                 noise=NoiseParams(measurement_rate_hz=10.0))  # fmt: skip
-    e_l = simulate(case).trace.columns["e_l"]
-    blocks = e_l.reshape(-1, 5)  # 50 Hz control, 10 Hz measurements
+    c = simulate(case).trace.columns
+    blocks = c["e_l"].reshape(-1, 5)  # 50 Hz control, 10 Hz measurements
     assert np.all(blocks == blocks[:, :1])
-    assert len(np.unique(blocks[:, 0])) == len(blocks)
+    # each sample is the true distance at its own time (no noise here)
+    true = np.hypot(c["target_x"] - c["x"], c["target_y"] - c["y"]).reshape(-1, 5)
+    assert np.allclose(blocks[:, 0], true[:, 0], rtol=0, atol=1e-12)
+    assert not np.allclose(blocks[:, 1], true[:, 1], rtol=0, atol=1e-6)  # held, not re-measured
