@@ -23,7 +23,7 @@ import numpy as np
 from sim import layout as L
 from sim.controllers import ControllerSpec
 from sim.expert import RuleTable
-from sim.kernel import CHUNK_ROBOTS, World, advance_parallel, advance_serial
+from sim.kernel import CHUNK_ROBOTS, World, advance_parallel, advance_serial, plan
 from sim.metrics import METRIC_COLUMNS, MetricParams, Metrics, finalize, finalize_array
 from sim.metrics import initial as initial_metrics
 from sim.target import TGT_HOLD, TGT_TABLE, TargetSpec, hold
@@ -468,20 +468,25 @@ class Pool:
     def todo(self, steps: int | np.ndarray) -> np.ndarray:
         """Control periods each slot would advance by: steps (one number or one per slot)
         for active slots, cut at each case's end; 0 for paused, finished or free slots."""
-        want = np.broadcast_to(np.asarray(steps, dtype=np.int64), self.clock.shape)
-        left = np.where(self.end < 0, np.iinfo(np.int64).max, self.end - self.clock)
-        return np.where(self.active, np.minimum(want, np.maximum(left, 0)), 0)
+        return self._plan(steps)[0]
+
+    def _plan(self, steps: int | np.ndarray) -> tuple[np.ndarray, int, int]:
+        want = np.asarray(steps, dtype=np.int64).reshape(-1)
+        if want.shape[0] not in (1, self.capacity):
+            raise ValueError(f"steps: one number or one per slot ({self.capacity})")
+        todo = np.empty(self.capacity, dtype=np.int64)
+        moving, most = plan(want, self.active, self.clock, self.end, todo)
+        return todo, moving, most
 
     def advance(self, steps: int | np.ndarray = 1, record: bool = False) -> np.ndarray | None:
         """Step every active slot by `steps` control periods (one number, or one per slot).
         With record, return the records [capacity, max steps, N_REC] (columns:
         sim.layout.REC_FIELDS); slot i's first todo(steps)[i] rows are filled."""
-        todo = self.todo(steps)
-        most = int(todo.max()) if len(todo) else 0
+        todo, moving, most = self._plan(steps)
         rec = np.empty((self.capacity, most if record else 0, L.N_REC))
         if most > 0:
-            kernel = _pick_kernel(self.parallel, int(np.count_nonzero(todo)), most)
-            kernel(self.world(), self.dt_s, todo, rec)
+            kernel = _pick_kernel(self.parallel, moving, most)
+            kernel(self.dt_s, todo, rec, *self.world())
         return rec if record else None
 
     def done(self, slot: int) -> bool:
@@ -668,5 +673,5 @@ def evaluate_gains(
             break
         todo = np.minimum(left, chunk_steps)
         kernel = _pick_kernel(parallel, k * n, int(todo.max()))
-        kernel(world, template.dt_s, todo, rec)
+        kernel(template.dt_s, todo, rec, *world)
     return finalize_array(state, template.dt_s).reshape(k, n, len(METRIC_COLUMNS))

@@ -57,7 +57,7 @@ class World(NamedTuple):
 
 
 def _advance_range(
-    lo: int, hi: int, world: World, dt: float, todo: np.ndarray, rec: np.ndarray,
+    lo: int, hi: int, world: tuple, dt: float, todo: np.ndarray, rec: np.ndarray,
     scratch: np.ndarray,
 ) -> None:  # fmt: skip
     """Advance robots lo..hi-1, robot n by todo[n] control periods of dt [s] from its clock.
@@ -381,20 +381,43 @@ SCRATCH = 14
 
 
 @njit(cache=True, nogil=True)
-def advance_serial(world, dt, todo, rec):  # fmt: skip
-    """Every robot, on one core."""
+def advance_serial(dt, todo, rec, *world):  # fmt: skip
+    """Every robot, on one core. world: the fields of a `World`, in order (passed unpacked:
+    numba types a tuple of arrays on every call, several microseconds a tick)."""
     scratch = np.empty(SCRATCH)
-    _advance_range_jit(0, world.state.shape[0], world, dt, todo, rec, scratch)
+    _advance_range_jit(0, world[0].shape[0], world, dt, todo, rec, scratch)
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def advance_parallel(world, dt, todo, rec):  # fmt: skip
+def advance_parallel(dt, todo, rec, *world):  # fmt: skip
     """Every robot, chunks of CHUNK_ROBOTS spread over the cores. The loop body is the serial
     build of the same function: numba's parallel outlining optimises a loop body less well."""
-    n = world.state.shape[0]
+    n = world[0].shape[0]
     n_chunks = (n + CHUNK_ROBOTS - 1) // CHUNK_ROBOTS
     scratch = np.empty((n_chunks, SCRATCH))
     for c in prange(n_chunks):
         lo = c * CHUNK_ROBOTS
         hi = min(lo + CHUNK_ROBOTS, n)
         _advance_range_jit(lo, hi, world, dt, todo, rec, scratch[c])
+
+
+@njit(cache=True, nogil=True)
+def plan(steps, active, clock, end, todo):  # fmt: skip
+    """todo[i] = the periods slot i advances by: steps[i] (steps[0] for all when steps has one
+    entry) if active, cut at its end (end < 0: none). Returns (slots that move, most periods
+    of one slot)."""
+    one = steps.shape[0] == 1
+    moving = 0
+    most = 0
+    for i in range(todo.shape[0]):
+        k = 0
+        if active[i]:
+            k = steps[0] if one else steps[i]
+            if end[i] >= 0:
+                k = min(k, max(end[i] - clock[i], 0))
+            k = max(k, 0)
+        todo[i] = k
+        if k > 0:
+            moving += 1
+            most = max(most, k)
+    return moving, most
