@@ -28,7 +28,7 @@ from sim import metrics
 from sim.expert import blend_gains, time_smooth, wrap_angle
 from sim.noise import STREAM_FLOOR, STREAM_POSE, STREAM_TARGET, STREAM_YAW, normal_pair
 from sim.pid import pid_step
-from sim.target import target_position
+from sim.target import target_track
 from sim.vehicle import move, wheel_loop, wheel_setpoints
 
 
@@ -56,6 +56,11 @@ class World(NamedTuple):
     tbl_y: np.ndarray
 
 
+CHUNK_ROBOTS = 64  # robots per task of the parallel build
+TRACK_BLOCK = 64  # periods of the UAV's track evaluated together (vectorised: sim.fastmath)
+SCRATCH = 14 + 2 * TRACK_BLOCK
+
+
 def _advance_range(
     lo: int, hi: int, world: tuple, dt: float, todo: np.ndarray, rec: np.ndarray,
     scratch: np.ndarray,
@@ -63,7 +68,7 @@ def _advance_range(
     """Advance robots lo..hi-1, robot n by todo[n] control periods of dt [s] from its clock.
 
     rec [N, max(todo), N_REC] receives one row per period, or has shape [N, 0, N_REC] for none.
-    scratch: (14,) work space. Compiled without reference counting (_nrt=False): the
+    scratch: (SCRATCH,) work space. Compiled without reference counting (_nrt=False): the
     increments and decrements of array views between inlined helpers otherwise cost more
     than the arithmetic of a step.
     """
@@ -160,14 +165,19 @@ def _advance_range(
 
         g = scratch[0:6]  # gains in force
         cub = scratch[6:14]  # smoothing cubics in force
+        track_x = scratch[14 : 14 + TRACK_BLOCK]  # the UAV's track, a block of periods ahead
+        track_y = scratch[14 + TRACK_BLOCK : 14 + 2 * TRACK_BLOCK]
         for s in range(n_steps):
             k = k0 + s
             t = k * dt
 
             # The reference point: the UAV's ground projection plus the formation offset.
-            tx, ty = target_position(tkind, tp, tbl_t, tbl_x, tbl_y, tstart, tlen, t)
-            tx += off_x
-            ty += off_y
+            b = s & (TRACK_BLOCK - 1)  # (a power of two)
+            if b == 0:
+                target_track(tkind, tp, tbl_t, tbl_x, tbl_y, tstart, tlen, k,
+                             min(TRACK_BLOCK, n_steps - s), dt, track_x, track_y)  # fmt: skip
+            tx = track_x[b] + off_x
+            ty = track_y[b] + off_y
 
             # Motion capture: poses sampled every meas_every periods, with noise; held between.
             measure = True
@@ -376,8 +386,6 @@ def _advance_range(
 
 
 _advance_range_jit = njit(cache=True, nogil=True, _nrt=False)(_advance_range)  # type: ignore[call-overload]
-CHUNK_ROBOTS = 64
-SCRATCH = 14
 
 
 @njit(cache=True, nogil=True)

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 from numba import njit
 
+from sim import fastmath as fm
 from sim.layout import N_TGT
 
 TGT_SEGMENT = 0  # from A towards B at a constant speed from t_start, then hover at B
@@ -89,16 +90,9 @@ def target_position(
         return ax + f * dx, ay + f * dy
     if kind == TGT_CIRCLE:
         ang = tp[4] + tp[3] * t
-        return tp[0] + tp[2] * math.cos(ang), tp[1] + tp[2] * math.sin(ang)
+        return tp[0] + tp[2] * fm.cos(ang), tp[1] + tp[2] * fm.sin(ang)
     if kind == TGT_SINES:
-        x = tp[0]
-        y = tp[1]
-        for k in range(2):
-            a, w, ph = tp[2 + 3 * k], tp[3 + 3 * k], tp[4 + 3 * k]
-            x += a * math.sin(w * t + ph)
-            a, w, ph = tp[8 + 3 * k], tp[9 + 3 * k], tp[10 + 3 * k]
-            y += a * math.sin(w * t + ph)
-        return x, y
+        return _sines(tp, t)
     # TGT_TABLE
     last = start + length - 1
     if t <= tbl_t[start]:
@@ -115,6 +109,48 @@ def target_position(
             hi = mid
     f = (t - tbl_t[lo]) / (tbl_t[hi] - tbl_t[lo])
     return tbl_x[lo] + f * (tbl_x[hi] - tbl_x[lo]), tbl_y[lo] + f * (tbl_y[hi] - tbl_y[lo])
+
+
+@njit(cache=True, inline="always")
+def _sines(tp: np.ndarray, t: float) -> tuple[float, float]:
+    """TGT_SINES: per axis a centre plus two sines (amplitude, frequency, phase)."""
+    x = tp[0] + tp[2] * fm.sin(tp[3] * t + tp[4])
+    x += tp[5] * fm.sin(tp[6] * t + tp[7])
+    y = tp[1] + tp[8] * fm.sin(tp[9] * t + tp[10])
+    y += tp[11] * fm.sin(tp[12] * t + tp[13])
+    return x, y
+
+
+@njit(cache=True, inline="always")
+def target_track(
+    kind: int,
+    tp: np.ndarray,
+    tbl_t: np.ndarray,
+    tbl_x: np.ndarray,
+    tbl_y: np.ndarray,
+    start: int,
+    length: int,
+    k0: int,
+    n: int,
+    dt: float,
+    out_x: np.ndarray,
+    out_y: np.ndarray,
+) -> None:
+    """The positions at the control periods k0 .. k0 + n - 1 (t = k dt) into out_x/out_y[:n]:
+    the same numbers as target_position at each t. The analytic kinds' loops have no branch
+    and use sim.fastmath, so the compiler evaluates several periods at once."""
+    if kind == TGT_SINES:
+        for s in range(n):
+            out_x[s], out_y[s] = _sines(tp, (k0 + s) * dt)
+    elif kind == TGT_CIRCLE:
+        for s in range(n):
+            ang = tp[4] + tp[3] * ((k0 + s) * dt)
+            out_x[s] = tp[0] + tp[2] * fm.cos(ang)
+            out_y[s] = tp[1] + tp[2] * fm.sin(ang)
+    else:
+        for s in range(n):
+            out_x[s], out_y[s] = target_position(kind, tp, tbl_t, tbl_x, tbl_y, start, length,
+                                                 (k0 + s) * dt)  # fmt: skip
 
 
 # --- built-in scenarios --------------------------------------------------------------------
