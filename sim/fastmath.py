@@ -94,7 +94,7 @@ def atan2(y: float, x: float) -> float:
     ay = abs(y)
     big = max(ax, ay)
     small = min(ax, ay)
-    t = small / max(big, 1e-300)  # in [0, 1]; 0 for the origin (no division by zero)
+    t = small / (big if big > 0.0 else 1.0)  # in [0, 1]; 0 at the origin
     # fdlibm's reduction of atan(t) to |u| < 7/16: u = t, (2t - 1) / (2 + t) or (t - 1) / (t + 1)
     mid = t >= 0.4375
     high = t >= 0.6875
@@ -109,5 +109,5 @@ def atan2(y: float, x: float) -> float:
     s2 = w * (_AT1 + w * (_AT3 + w * (_AT5 + w * (_AT7 + w * _AT9))))
     a = hi - ((u * (s1 + s2) - lo) - u)  # atan(t), in [0, pi/4]
     a = (_PIO2_HI - (a - _PIO2_LO)) if ay > ax else a  # atan(|y| / |x|), in [0, pi/2]
-    a = (_PI_HI - (a - _PI_LO)) if x < 0.0 else a  # the left half-plane
+    a = (_PI_HI - (a - _PI_LO)) if math.copysign(1.0, x) < 0.0 else a  # left half-plane, -0
     return math.copysign(a, y)

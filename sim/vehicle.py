@@ -17,6 +17,8 @@ from dataclasses import dataclass
 
 from numba import njit
 
+from sim import fastmath as fm
+
 
 @dataclass(frozen=True)
 class VehicleParams:
@@ -84,17 +86,17 @@ def move(
     straight line of length v h when omega is 0)."""
     half = 0.5 * omega * h
     mid = yaw + half
-    if abs(half) < 0.1:  # sin(z)/z by its series: exact to machine precision for |z| < 0.1
-        z2 = half * half
-        f = 1.0 - z2 / 6.0 * (1.0 - z2 / 20.0 * (1.0 - z2 / 42.0 * (1.0 - z2 / 72.0)))
-    else:
-        f = math.sin(half) / half
+    # sin(z)/z: by its series for |z| < 0.1 (exact to machine precision there), else the
+    # quotient; both are computed and one is taken, so that a loop of moves has no branch.
+    z2 = half * half
+    series = 1.0 - z2 / 6.0 * (1.0 - z2 / 20.0 * (1.0 - z2 / 42.0 * (1.0 - z2 / 72.0)))
+    small = abs(half) < 0.1
+    safe = 1.0 if small else half
+    f = series if small else fm.sin(safe) / safe
     step = v * h * f
-    x += step * math.cos(mid)
-    y += step * math.sin(mid)
+    x += step * fm.cos(mid)
+    y += step * fm.sin(mid)
     yaw += omega * h
-    if yaw > math.pi:
-        yaw -= 2.0 * math.pi
-    elif yaw <= -math.pi:
-        yaw += 2.0 * math.pi
+    yaw = yaw - 2.0 * math.pi if yaw > math.pi else yaw
+    yaw = yaw + 2.0 * math.pi if yaw <= -math.pi else yaw
     return x, y, yaw
