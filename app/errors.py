@@ -6,6 +6,7 @@ cannot carry): the handler here names each field and the reason and never echoes
 
 from __future__ import annotations
 
+import json
 import logging
 from collections.abc import Sequence
 from typing import Any
@@ -28,6 +29,16 @@ from kb.store import (
 )
 
 log = logging.getLogger("expertpid.api")
+
+
+class StrictJSONResponse(JSONResponse):
+    """JSON as RFC 8259 defines it: a NaN or an infinity is a bug to hear about (a 500 in
+    the log), never `NaN` in an answer that no JSON parser accepts."""
+
+    def render(self, content: Any) -> bytes:
+        return json.dumps(
+            content, ensure_ascii=False, allow_nan=False, indent=None, separators=(",", ":")
+        ).encode("utf-8")
 
 
 class Problem(BaseModel):
@@ -53,7 +64,7 @@ def problem_response(
     status: int, problems: Sequence[str], headers: dict[str, str] | None = None
 ) -> JSONResponse:
     problems = list(problems) or ["(request): rejected"]
-    return JSONResponse(
+    return StrictJSONResponse(
         {"detail": "; ".join(problems), "problems": problems}, status_code=status, headers=headers
     )
 

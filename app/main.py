@@ -10,7 +10,7 @@ from anyio import to_thread
 from fastapi import FastAPI
 
 from app.api import health, kbs
-from app.errors import install_error_handlers
+from app.errors import StrictJSONResponse, install_error_handlers
 from app.middleware import BodySizeLimit
 from app.settings import Settings
 from kb.store import KnowledgeBaseStore
@@ -45,6 +45,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         description=DESCRIPTION,
         lifespan=lifespan,
         separate_input_output_schemas=False,
+        default_response_class=StrictJSONResponse,
     )
     app.state.settings = settings
     install_error_handlers(app)

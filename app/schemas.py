@@ -9,6 +9,9 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from kb.document import KnowledgeBaseDocument, default_document
 
+FINITE = ConfigDict(allow_inf_nan=False)
+"""For answers whose schema says number: a NaN or an infinity is refused, never sent as null."""
+
 READ_ONLY_FIELDS = ("id", "version", "is_default", "created_at", "updated_at")
 """Fields GET adds to the document; PUT accepts them back (the id must match the path)."""
 
@@ -86,6 +89,8 @@ class Health(BaseModel):
 
 
 class ChannelGains(BaseModel):
+    model_config = FINITE
+
     kp: float
     ki: float
     kd: float
@@ -101,6 +106,8 @@ class MatchedRule(BaseModel):
 class Cubic(BaseModel):
     """w(x) = a x^3 + b x^2 + c x + d: the weight of the upper side across the band."""
 
+    model_config = FINITE
+
     a: float
     b: float
     c: float
@@ -108,6 +115,8 @@ class Cubic(BaseModel):
 
 
 class Smoothing(BaseModel):
+    model_config = FINITE
+
     distance_band_m: float
     angle_band_deg: float
     share: float = Field(
@@ -122,6 +131,8 @@ class Smoothing(BaseModel):
 
 
 class InferenceResult(BaseModel):
+    model_config = FINITE
+
     kb_id: str
     version: int
     e_l: float = Field(description="distance error, metres")

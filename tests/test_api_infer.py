@@ -3,6 +3,7 @@ and the smoothing weights where the error-domain smoothing of SPEC §5 applies."
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Iterator
 from typing import Any
@@ -88,3 +89,60 @@ def test_smoothed_gains_meet_the_rules_at_the_band_edges(client: TestClient) -> 
     assert triple(above["linear"]) == pytest.approx((0.4, 0.0, 0.0))
     mid = infer(client, e_l=5.0, e_a_deg=30, distance_band_m=1.0)
     assert mid["linear"]["kp"] == pytest.approx(0.3)
+
+
+def strict_json(text: str) -> Any:
+    """Parse as RFC 8259 JSON: NaN and Infinity are not JSON."""
+
+    def refuse(name: str) -> Any:
+        raise AssertionError(f"{name} in a JSON answer")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+def numbers_are_finite(node: Any, where: str = "") -> None:
+    if isinstance(node, dict):
+        for k, v in node.items():
+            numbers_are_finite(v, f"{where}.{k}")
+    elif isinstance(node, list):
+        for i, v in enumerate(node):
+            numbers_are_finite(v, f"{where}[{i}]")
+    elif isinstance(node, float):
+        assert math.isfinite(node), where
+
+
+@pytest.mark.parametrize(
+    ("params", "parameter"),
+    [
+        ({"distance_band_m": "1e-300"}, "distance_band_m"),
+        ({"distance_band_m": "1e-105"}, "distance_band_m"),
+        ({"distance_band_m": "5e-324"}, "distance_band_m"),
+        ({"distance_band_m": "9.9e-7"}, "distance_band_m"),
+        ({"angle_band_deg": "1e-300"}, "angle_band_deg"),
+        ({"angle_band_deg": "1e-105"}, "angle_band_deg"),
+        ({"angle_band_deg": "5e-5"}, "angle_band_deg"),
+    ],
+)
+def test_bands_too_narrow_to_evaluate_are_422_naming_the_parameter(
+    client: TestClient, params: dict[str, str], parameter: str
+) -> None:
+    r = client.get("/api/kbs/default/infer", params={"e_l": "3", "e_a_deg": "0", **params})
+    assert r.status_code == 422, r.text
+    assert r.json()["problems"][0].startswith(f"{parameter} (query parameter): ")
+
+
+@pytest.mark.parametrize("exponent", range(-320, 1, 7))
+def test_no_band_width_gives_a_500_or_a_number_that_is_not_one(
+    client: TestClient, exponent: int
+) -> None:
+    """Over the whole range of doubles: either 422, or an answer in RFC 8259 JSON whose
+    numbers are finite, and on the threshold (inside the band) the cubic is given."""
+    width = f"1e{exponent}"
+    for params in ({"distance_band_m": width}, {"angle_band_deg": width}):
+        r = client.get("/api/kbs/default/infer", params={"e_l": "3", "e_a_deg": "60", **params})
+        assert r.status_code in (200, 422), r.text
+        body = strict_json(r.text)
+        numbers_are_finite(body)
+        if r.status_code == 200:
+            key = "distance_cubic" if "distance_band_m" in params else "angle_cubic"
+            assert body["smoothing"][key] is not None

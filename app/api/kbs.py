@@ -50,6 +50,20 @@ router = APIRouter(prefix="/api/kbs", tags=["knowledge bases"], responses=COMMON
 ID_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
 MAX_VERSION = 2**31 - 1
 MAX_NESTING = 32  # a knowledge base nests 5 deep; deeper is not one
+MIN_DISTANCE_BAND_M = 1e-6
+"""Narrower smoothing bands are refused: their weight cubics (~1/width^3) overflow."""
+MIN_ANGLE_BAND_DEG = math.degrees(1e-6)
+
+
+def _band_parameter(message: str) -> str:
+    """Which query parameter a band-width error from inference is about."""
+    low = message.lower()
+    if "angle" in low and "distance" not in low:
+        return "angle_band_deg"
+    if "distance" in low and "angle" not in low:
+        return "distance_band_m"
+    return "distance_band_m, angle_band_deg"
+
 
 KbId = Annotated[
     str,
@@ -442,25 +456,51 @@ def infer_gains(
     ],
     distance_band_m: Annotated[
         float,
-        Query(ge=0.0, allow_inf_nan=False, description="smoothing band width on e_l, m"),
+        Query(
+            ge=0.0,
+            allow_inf_nan=False,
+            description="smoothing band width on e_l, m: 0 (none) or at least 1e-6",
+        ),
     ] = 0.0,
     angle_band_deg: Annotated[
         float,
-        Query(ge=0.0, allow_inf_nan=False, description="smoothing band width on |e_a|, deg"),
+        Query(
+            ge=0.0,
+            allow_inf_nan=False,
+            description="smoothing band width on |e_a|, deg: 0 (none) or at least 5.73e-5 "
+            "(1e-6 rad)",
+        ),
     ] = 0.0,
 ) -> InferenceResult:
     """e_a is wrapped to (-180, 180] as in the controller; the table reads |e_a|. With a
     band width > 0 the gains are the smoothed blend of SPEC §5 (error domain), and
     `smoothing` gives the matched rule's share and the weight cubics in force."""
+    for param, width, least, unit in (
+        ("distance_band_m", distance_band_m, MIN_DISTANCE_BAND_M, "m"),
+        ("angle_band_deg", angle_band_deg, MIN_ANGLE_BAND_DEG, "deg"),
+    ):
+        if 0.0 < width < least:
+            raise ApiError(
+                422,
+                [
+                    f"{param} (query parameter): a band narrower than {least:.3g} {unit} "
+                    "cannot be evaluated; use 0 for no smoothing"
+                ],
+            )
     kb = store.get(kb_id)
     table = kb.document.to_table()
     e_a_rad = math.radians(e_a_deg)
     try:
         result = infer(table, e_l, e_a_rad, distance_band_m, math.radians(angle_band_deg))
-    except ValueError as exc:
-        msg = str(exc)
-        param = "angle_band_deg" if msg.startswith("angle band") else "distance_band_m"
-        raise ApiError(422, [f"{param} (query parameter): {msg}"]) from None
+    except (ValueError, ArithmeticError) as exc:
+        raise ApiError(422, [f"{_band_parameter(str(exc))} (query parameter): {exc}"]) from None
+    numbers = [*result.gains.values(), result.share, *result.distance_cubic, *result.angle_cubic]
+    if not all(math.isfinite(v) for v in numbers):
+        raise ApiError(
+            422,
+            ["distance_band_m, angle_band_deg (query parameters): the blend is not finite "
+             "for these band widths"],
+        )  # fmt: skip
     gains = result.channel_gains()
     smoothing = None
     if distance_band_m > 0.0 or angle_band_deg > 0.0:
