@@ -111,15 +111,27 @@ _STORE_STATUS: list[tuple[type[StoreError], int]] = [
 ]
 
 
+METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS")
+
+
 def allowed_methods(request: Request) -> list[str]:
-    """Every method some route serves at this path (Starlette's 405 names only the first
-    route's, but one path has a route per method here)."""
-    methods: set[str] = set()
-    for route in request.app.router.routes:
-        match, _ = route.matches({**request.scope, "method": "GET"})
-        if match != Match.NONE:
-            methods |= set(getattr(route, "methods", None) or ())
-    return sorted(methods)
+    """Every method some route serves at this path, probed through the routes' public
+    `matches` (routers included into the app are matched as a whole); HEAD wherever GET is
+    (app.middleware.HeadAsGet answers it)."""
+    scope = {
+        "type": "http",
+        "path": request.scope["path"],
+        "root_path": request.scope.get("root_path", ""),
+        "headers": [],
+    }
+    methods = set()
+    for method in METHODS:
+        probe = {**scope, "method": method}
+        if any(route.matches(probe)[0] is Match.FULL for route in request.app.router.routes):
+            methods.add(method)
+    if "GET" in methods:
+        methods.add("HEAD")
+    return [m for m in METHODS if m in methods]
 
 
 def install_error_handlers(app: FastAPI) -> None:

@@ -11,7 +11,7 @@ from fastapi import FastAPI
 
 from app.api import health, kbs
 from app.errors import StrictJSONResponse, install_error_handlers
-from app.middleware import BodySizeLimit
+from app.middleware import BodySizeLimit, HeadAsGet
 from app.settings import Settings
 from kb.store import KnowledgeBaseStore
 
@@ -52,4 +52,5 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(health.router)
     app.include_router(kbs.router)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
+    app.add_middleware(HeadAsGet)
     return app

@@ -97,6 +97,13 @@ class KnowledgeBaseDocument(BaseModel):
     rules: list[list[Rule]] = Field(description="rules[row][col]; rows by e_l, columns by |e_a|.")
     notes: Annotated[str, Field(max_length=8000)] = ""
 
+    @field_validator("schema_version", mode="before")
+    @classmethod
+    def _schema_version_is_a_number(cls, v: Any) -> Any:
+        if isinstance(v, bool):  # True == 1 in Python, but not in JSON
+            raise ValueError("must be the number 1, not a boolean")
+        return v
+
     @field_validator("name")
     @classmethod
     def _name_not_blank(cls, v: str) -> str:

@@ -6,6 +6,7 @@ from typing import Annotated
 
 from fastapi import Depends, Header, Request
 
+from app.errors import ApiError
 from kb.store import AnyEtag, IfMatch, KnowledgeBaseStore
 
 
@@ -22,12 +23,13 @@ def parse_if_match(value: str | None) -> IfMatch:
     unquoted token is taken as an ETag too, for hand-typed requests. Absent or blank: None."""
     if value is None or not value.strip():
         return None
-    value = value.strip()
-    if value == "*":
+    parts = [p.strip() for p in value.split(",") if p.strip()]
+    if parts == ["*"]:
         return AnyEtag
+    if "*" in parts:
+        raise ApiError(400, ["If-Match (header): * cannot be combined with ETags"])
     tags = set()
-    for part in value.split(","):
-        tag = part.strip()
+    for tag in parts:
         if tag.startswith("W/"):
             continue
         if len(tag) >= 2 and tag[0] == tag[-1] == '"':
@@ -38,7 +40,8 @@ def parse_if_match(value: str | None) -> IfMatch:
 
 
 def _if_match(
-    if_match: Annotated[
+    request: Request,
+    _documented: Annotated[
         str | None,
         Header(
             alias="If-Match",
@@ -48,7 +51,9 @@ def _if_match(
         ),
     ] = None,
 ) -> IfMatch:
-    return parse_if_match(if_match)
+    # Several If-Match fields are one list (RFC 9110, 5.3): their order must not matter.
+    fields = request.headers.getlist("if-match")
+    return parse_if_match(", ".join(fields) if fields else None)
 
 
 Precondition = Annotated[IfMatch, Depends(_if_match)]

@@ -5,11 +5,12 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from typing import Annotated, Any
 
 from anyio import to_thread
 from fastapi import APIRouter, Body, Depends, Path, Query, Request, Response
-from pydantic import ValidationError
+from pydantic import BeforeValidator, ValidationError
 
 from app.api.deps import Precondition, Store, quote_etag
 from app.errors import (
@@ -73,7 +74,21 @@ KbId = Annotated[
         examples=[DEFAULT_KB_ID],
     ),
 ]
-VersionNumber = Annotated[int, Path(ge=1, le=MAX_VERSION, description="version number, from 1")]
+
+
+def _decimal_digits(value: Any) -> Any:
+    """A version in a URL is written in decimal digits: Python's int syntax (`1_0`, ` 1`,
+    `+1`, other scripts' digits) is not a URL's."""
+    if isinstance(value, str) and not re.fullmatch(r"[0-9]{1,10}", value):
+        raise ValueError("must be a whole number written in the digits 0-9")
+    return value
+
+
+VersionNumber = Annotated[
+    int,
+    BeforeValidator(_decimal_digits),
+    Path(ge=1, le=MAX_VERSION, description="version number, from 1"),
+]
 DocumentBody = Annotated[
     KnowledgeBaseWrite,
     Body(description="a knowledge-base document (the CLI's --kb file, or what GET returns)"),

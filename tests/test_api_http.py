@@ -1,0 +1,99 @@
+"""HTTP as RFC 9110 reads it: 405 names the allowed methods, HEAD wherever GET, several
+If-Match fields are one list, a version in a URL is decimal digits, numbers are numbers."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from typing import Any
+
+import pytest
+from fastapi.testclient import TestClient
+
+import kb
+from app.main import create_app
+from app.settings import Settings
+
+
+@pytest.fixture
+def client(tmp_path: Any) -> Iterator[TestClient]:
+    with TestClient(create_app(Settings(db_url=f"sqlite:///{tmp_path / 'kb.db'}"))) as c:
+        yield c
+
+
+def table1() -> dict[str, Any]:
+    return kb.default_document().model_dump(mode="json")
+
+
+ROUTES = [
+    ("/api/health", {"GET", "HEAD"}),
+    ("/api/kbs", {"GET", "HEAD", "POST"}),
+    ("/api/kbs/default", {"GET", "HEAD", "PUT", "PATCH", "DELETE"}),
+    ("/api/kbs/default/versions", {"GET", "HEAD"}),
+    ("/api/kbs/default/versions/1/restore", {"POST"}),
+    ("/api/kbs/default/infer", {"GET", "HEAD"}),
+]
+
+
+@pytest.mark.parametrize(("path", "allowed"), ROUTES)
+def test_every_405_names_the_methods_the_path_allows(
+    client: TestClient, path: str, allowed: set[str]
+) -> None:
+    for method in {"GET", "POST", "PUT", "PATCH", "DELETE"} - allowed:
+        r = client.request(method, path)
+        assert r.status_code == 405, (method, path)
+        assert {m.strip() for m in r.headers["allow"].split(",")} == allowed
+
+
+@pytest.mark.parametrize("path", ["/api/health", "/api/kbs", "/api/kbs/default",
+                                  "/api/kbs/default/export"])  # fmt: skip
+def test_head_answers_as_get_without_a_body(client: TestClient, path: str) -> None:
+    got = client.get(path)
+    head = client.head(path)
+    assert head.status_code == got.status_code == 200
+    assert head.content == b""
+    assert head.headers["content-length"] == str(len(got.content))
+    assert head.headers.get("etag") == got.headers.get("etag")
+
+
+def test_several_if_match_fields_are_one_list_in_any_order(client: TestClient) -> None:
+    for order in ("stale first", "current first"):
+        current = client.get("/api/kbs/default").headers["etag"]
+        stale = '"1-0000000000000000"'
+        fields = [stale, current] if order == "stale first" else [current, stale]
+        r = client.put(
+            "/api/kbs/default",
+            content=json.dumps({**table1(), "notes": order}),
+            headers=[("content-type", "application/json")] + [("if-match", f) for f in fields],
+        )
+        assert r.status_code == 200, (order, r.text)
+    r = client.put(
+        "/api/kbs/default",
+        json=table1(),
+        headers=[("if-match", '"1-0000000000000000"'), ("if-match", '"2-0000000000000000"')],
+    )
+    assert r.status_code == 412
+
+
+@pytest.mark.parametrize("n", ["1_0", "+1", " 1", "1 ", "0x1", "١", "1e1", "01" + "0" * 10])
+def test_a_version_in_the_url_is_decimal_digits(client: TestClient, n: str) -> None:
+    client.put("/api/kbs/default", json=table1(), headers={"If-Match": "*"})  # now 2 versions
+    r = client.get(f"/api/kbs/default/versions/{n}")
+    assert r.status_code == 422, (n, r.text)
+    assert r.json()["problems"][0].startswith("n (path parameter): ")
+
+
+def test_schema_version_true_is_not_the_number_1(client: TestClient) -> None:
+    body = json.dumps({**table1(), "schema_version": True})
+    for method, path, headers in (
+        ("POST", "/api/kbs", {}),
+        ("PUT", "/api/kbs/default", {"If-Match": "*"}),
+        ("POST", "/api/kbs/import", {}),
+    ):
+        r = client.request(
+            method, path, content=body, headers={"content-type": "application/json", **headers}
+        )
+        assert r.status_code == 422, (path, r.text)
+        assert any(p.startswith("schema_version: ") for p in r.json()["problems"])
+    with pytest.raises(kb.KnowledgeBaseError, match="schema_version"):
+        kb.validate_document({**table1(), "schema_version": True})
