@@ -383,7 +383,7 @@ class KnowledgeBaseStore:
     def versions(self, kb_id: str) -> list[VersionInfo]:
         v = kb_versions.c
         with self._transaction(write=False) as conn:
-            self._live_row(conn, kb_id, lock=False)
+            self._any_row(conn, kb_id, lock=False)  # a deleted one keeps its history
             rows = conn.execute(
                 select(v.version, v.etag, v.action, v.restored_from, v.name, v.created_at)
                 .where(v.kb_id == kb_id)
@@ -403,7 +403,7 @@ class KnowledgeBaseStore:
 
     def version(self, kb_id: str, n: int) -> StoredVersion:
         with self._transaction(write=False) as conn:
-            self._live_row(conn, kb_id, lock=False)
+            self._any_row(conn, kb_id, lock=False)
             return self._version(conn, kb_id, n)
 
     # -- writes -----------------------------------------------------------------------------
@@ -439,11 +439,25 @@ class KnowledgeBaseStore:
             return self._current(conn, self._live_row(conn, kb_id, lock=False))
 
     def restore(self, kb_id: str, n: int, if_match: IfMatch) -> StoredKnowledgeBase:
-        """Make version n's document the current one, as a new version."""
-        _require(if_match)
+        """Make version n's document the current one, as a new version.
+
+        Also for a deleted knowledge base, which comes back so: then If-Match is either
+        absent or the ETag of the deletion (as its history lists it); `*` fails, as nothing
+        is current."""
         with self._transaction(write=True) as conn:
-            row = self._live_row(conn, kb_id, lock=True)
-            _check(row, if_match)
+            row = self._any_row(conn, kb_id, lock=True)
+            if row.deleted:
+                if if_match is AnyEtag:
+                    raise PreconditionFailed(
+                        f"If-Match: * needs a current version, but {kb_id!r} is deleted; "
+                        "send no If-Match, or the ETag of the deletion",
+                        row.etag,
+                    )
+                if if_match is not None:
+                    _check(row, if_match)
+            else:
+                _require(if_match)
+                _check(row, if_match)
             old = self._version(conn, kb_id, n)
             if old.document is None:
                 raise VersionConflict(
@@ -578,11 +592,21 @@ class KnowledgeBaseStore:
         )
 
     def _live_row(self, conn: Connection, kb_id: str, *, lock: bool) -> Any:
+        row = self._any_row(conn, kb_id, lock=lock)
+        if row.deleted:
+            raise NotFound(
+                f"no knowledge base with id {kb_id!r} (it was deleted; its history can "
+                "still be listed, and a version restored)"
+            )
+        return row
+
+    def _any_row(self, conn: Connection, kb_id: str, *, lock: bool) -> Any:
+        """The knowledge base's row, also when it is deleted (its history stays)."""
         query = select(knowledge_bases).where(knowledge_bases.c.id == kb_id)
         if lock:
             query = query.with_for_update()
         row = conn.execute(query).first()
-        if row is None or row.deleted:
+        if row is None:
             raise NotFound(f"no knowledge base with id {kb_id!r}")
         return row
 

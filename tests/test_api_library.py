@@ -170,8 +170,39 @@ def test_a_created_knowledge_base_can_be_deleted(client: TestClient) -> None:
     url = c.headers["location"]
     assert client.delete(url, headers={"If-Match": c.headers["etag"]}).status_code == 204
     assert client.get(url).status_code == 404
-    assert client.get(url + "/versions").status_code == 404
     assert client.delete(url, headers={"If-Match": "*"}).status_code == 404
+
+
+def test_a_deleted_knowledge_base_keeps_its_history_listable_and_restorable(
+    client: TestClient,
+) -> None:
+    c = client.post("/api/kbs", json={**table1(), "name": "kept"})
+    url = c.headers["location"]
+    v2 = client.put(url, json={**table1(), "name": "kept, v2"}, headers={"If-Match": "*"})
+    assert client.delete(url, headers={"If-Match": v2.headers["etag"]}).status_code == 204
+    history = client.get(url + "/versions").json()["items"]
+    assert [v["action"] for v in history] == ["create", "replace", "delete"]
+    assert client.get(url + "/versions/2").json()["document"]["name"] == "kept, v2"
+    assert client.get(url + "/versions/3").json()["document"] is None
+    assert client.head(url + "/versions").status_code == 200
+    # nothing is current, so * does not match; a stale ETag neither
+    star = client.post(url + "/versions/1/restore", headers={"If-Match": "*"})
+    assert star.status_code == 412
+    stale = client.post(url + "/versions/1/restore", headers={"If-Match": v2.headers["etag"]})
+    assert stale.status_code == 412
+    assert client.post(url + "/versions/3/restore").status_code == 409  # the deletion itself
+    assert client.get(url).status_code == 404  # nothing of that changed anything
+    back = client.post(url + "/versions/2/restore", headers={"If-Match": history[2]["etag"]})
+    assert back.status_code == 200, back.text
+    assert back.json()["name"] == "kept, v2" and back.json()["version"] == 4
+    assert client.get(url).json()["name"] == "kept, v2"
+    assert url.rsplit("/", 1)[1] in [i["id"] for i in client.get("/api/kbs").json()["items"]]
+    # live again: a restore needs If-Match as any write
+    assert client.post(url + "/versions/1/restore").status_code == 428
+    gone = client.delete(url, headers={"If-Match": back.headers["etag"]})
+    assert gone.status_code == 204
+    again = client.post(url + "/versions/1/restore")  # no If-Match: also allowed when deleted
+    assert again.status_code == 200 and again.json()["name"] == "kept"
 
 
 def test_versions_list_get_and_restore(client: TestClient) -> None:

@@ -429,7 +429,9 @@ def restore_version(
     kb_id: KbId, n: VersionNumber, store: Store, if_match: Precondition, response: Response
 ) -> KnowledgeBaseRead:
     """Nothing is rewritten: version n's document becomes the newest version, with a new
-    ETag, and the history records where it came from (`restored_from`)."""
+    ETag, and the history records where it came from (`restored_from`). A deleted knowledge
+    base keeps its history and comes back so: then send no If-Match, or the ETag of the
+    deletion (from its history); `*` is 412, as nothing is current."""
     return _with_etag(response, store.restore(kb_id, n, if_match))
 
 
