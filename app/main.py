@@ -5,13 +5,16 @@ from __future__ import annotations
 
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from typing import Any
 
-from anyio import to_thread
+from anyio import CapacityLimiter, to_thread
 from fastapi import FastAPI
+from pydantic import BaseModel
 
 from app.api import health, kbs
 from app.errors import StrictJSONResponse, install_error_handlers
 from app.middleware import BodySizeLimit, HeadAsGet
+from app.schemas import KnowledgeBaseWrite
 from app.settings import Settings
 from kb.store import KnowledgeBaseStore
 
@@ -35,6 +38,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         try:
             await to_thread.run_sync(store.migrate)
             app.state.store = store
+            app.state.validation_limiter = CapacityLimiter(settings.validation_threads)
             yield
         finally:
             store.close()
@@ -48,9 +52,31 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         default_response_class=StrictJSONResponse,
     )
     app.state.settings = settings
+    _document_schemas(app, [KnowledgeBaseWrite])
     install_error_handlers(app)
     app.include_router(health.router)
     app.include_router(kbs.router)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
     app.add_middleware(HeadAsGet)
     return app
+
+
+def _document_schemas(app: FastAPI, models: list[type[BaseModel]]) -> None:
+    """Add to the OpenAPI components the models of bodies that the routes read themselves
+    (to parse and validate them once, off the event loop), so that the schema still says
+    what the body is."""
+    generate = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is not None:
+            return app.openapi_schema
+        spec = generate()
+        schemas = spec.setdefault("components", {}).setdefault("schemas", {})
+        for model in models:
+            schema = model.model_json_schema(ref_template="#/components/schemas/{model}")
+            for name, sub in schema.pop("$defs", {}).items():
+                schemas.setdefault(name, sub)
+            schemas.setdefault(model.__name__, schema)
+        return spec
+
+    app.openapi = openapi  # type: ignore[method-assign]

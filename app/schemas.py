@@ -20,12 +20,11 @@ def table1_example() -> dict[str, Any]:
     return default_document().model_dump(mode="json")
 
 
-class KnowledgeBaseWrite(KnowledgeBaseDocument):
-    """The body of POST and PUT: a knowledge-base document. The read-only fields that GET
-    adds may be sent back unchanged: `id` must then match the path, the others are ignored
-    (the precondition of a write is its If-Match header, not `version`)."""
+class ReadOnlySent(BaseModel):
+    """The read-only fields that GET adds and a write may send back: typed as GET gives
+    them; `id` must then match the path, the others are ignored."""
 
-    model_config = ConfigDict(json_schema_extra={"examples": [table1_example()]})
+    model_config = ConfigDict(strict=True)
 
     id: str | None = Field(None, description="read-only; must match the path if sent")
     version: int | None = Field(None, description="read-only; ignored")
@@ -33,8 +32,14 @@ class KnowledgeBaseWrite(KnowledgeBaseDocument):
     created_at: str | None = Field(None, description="read-only; ignored")
     updated_at: str | None = Field(None, description="read-only; ignored")
 
-    def document(self) -> KnowledgeBaseDocument:
-        return KnowledgeBaseDocument.model_validate(self.model_dump(exclude=set(READ_ONLY_FIELDS)))
+
+class KnowledgeBaseWrite(KnowledgeBaseDocument, ReadOnlySent):
+    """The body of POST and PUT: a knowledge-base document. The read-only fields that GET
+    adds may be sent back unchanged: `id` must then match the path, the others are ignored
+    (the precondition of a write is its If-Match header, not `version`). The routes validate
+    a body once, as a ReadOnlySent and a KnowledgeBaseDocument; this model is its schema."""
+
+    model_config = ConfigDict(json_schema_extra={"examples": [table1_example()]})
 
 
 class KnowledgeBaseRead(KnowledgeBaseDocument):

@@ -31,6 +31,13 @@ class Settings(BaseSettings):
     max_body_bytes: int = Field(
         1_048_576, ge=1024, description="largest request body accepted (413 above it)"
     )
+    validation_threads: int = Field(
+        2,
+        ge=1,
+        le=64,
+        description="how many request bodies are parsed and validated at once (worker "
+        "threads; the event loop never does it)",
+    )
     db_busy_timeout_s: float = Field(
         10.0, gt=0, description="how long a write waits for another writer's lock (SQLite)"
     )

@@ -19,6 +19,7 @@ from pydantic import (
     ValidationError,
     ValidationInfo,
     field_validator,
+    model_validator,
 )
 
 from kb.table import RuleTable
@@ -28,6 +29,18 @@ MAX_GAIN = 100.0
 MAX_DISTANCE_M = 1000.0
 MAX_THRESHOLDS = 16
 MAX_NAME = 100
+MAX_CELLS_PER_AXIS = MAX_THRESHOLDS + 1
+"""A table has at most 17 rows of 17 rules: its shape is checked before any cell is."""
+MAX_PROBLEMS = 100
+MAX_RULE_NAME = 64
+MAX_DESCRIPTION = 4000
+MAX_NOTES = 8000
+_MAX_TEXT = MAX_NAME + MAX_DESCRIPTION + MAX_NOTES + MAX_CELLS_PER_AXIS**2 * MAX_RULE_NAME
+MAX_OBJECTS_IN_TEXT = 3 * MAX_CELLS_PER_AXIS**2 + 1 + _MAX_TEXT
+"""Upper bound of the `{` in the text of any valid document (its objects, and braces
+inside its strings): a text with more is refused before it is parsed into objects."""
+MAX_ARRAYS_IN_TEXT = 5 + MAX_CELLS_PER_AXIS + MAX_CELLS_PER_AXIS**2 + _MAX_TEXT
+"""A rejection lists at most this many problems, then says how many more there were."""
 
 GainValue = Annotated[float, Field(ge=0.0, le=MAX_GAIN, allow_inf_nan=False)]
 Boundary = Literal["below", "above"]
@@ -48,11 +61,12 @@ class Rule(BaseModel):
     """One cell of the table: the gains of both channels while the errors lie in the cell."""
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True, strict=True)
-    name: Annotated[str, Field(min_length=1, max_length=64)] | None = None
+    name: Annotated[str, Field(min_length=1, max_length=MAX_RULE_NAME)] | None = None
     angular: Gains
     linear: Gains
     inferred: list[GainPath] = Field(
         default_factory=list,
+        max_length=6,
         description="Gains of this cell that are reconstructed rather than read in the source.",
     )
 
@@ -79,23 +93,42 @@ class KnowledgeBaseDocument(BaseModel):
 
     schema_version: Literal[1] = 1
     name: Annotated[str, Field(min_length=1, max_length=MAX_NAME)]
-    description: Annotated[str, Field(max_length=4000)] = ""
+    description: Annotated[str, Field(max_length=MAX_DESCRIPTION)] = ""
     distance_thresholds_m: list[float] = Field(
-        description="Ascending thresholds on e_l in metres; n thresholds make n + 1 rows."
+        max_length=MAX_THRESHOLDS,
+        description="Ascending thresholds on e_l in metres; n thresholds make n + 1 rows.",
     )
     distance_boundaries: list[Boundary] = Field(
+        max_length=MAX_THRESHOLDS,
         description="For each distance threshold, whether e_l equal to it belongs to the row "
-        "'below' or 'above' it."
+        "'below' or 'above' it.",
     )
     angle_thresholds_deg: list[float] = Field(
-        description="Ascending thresholds on |e_a| in degrees, in (0, 180); n make n + 1 columns."
+        max_length=MAX_THRESHOLDS,
+        description="Ascending thresholds on |e_a| in degrees, in (0, 180); n make n + 1 columns.",
     )
     angle_boundaries: list[Boundary] = Field(
+        max_length=MAX_THRESHOLDS,
         description="For each angle threshold, whether |e_a| equal to it belongs to the column "
-        "'below' or 'above' it."
+        "'below' or 'above' it.",
     )
-    rules: list[list[Rule]] = Field(description="rules[row][col]; rows by e_l, columns by |e_a|.")
-    notes: Annotated[str, Field(max_length=8000)] = ""
+    # Lengths are checked before the items: an impossible shape is refused at once.
+    rules: list[Annotated[list[Rule], Field(max_length=MAX_CELLS_PER_AXIS)]] = Field(
+        max_length=MAX_CELLS_PER_AXIS,
+        description="rules[row][col]; rows by e_l, columns by |e_a|; at most 17 x 17.",
+    )
+    notes: Annotated[str, Field(max_length=MAX_NOTES)] = ""
+
+    @model_validator(mode="before")
+    @classmethod
+    def _few_unknown_fields(cls, data: Any) -> Any:
+        # Each unknown field is one problem; a body of thousands is refused as one.
+        if isinstance(data, dict) and len(data) > MAX_PROBLEMS:
+            unknown = [k for k in data if k not in cls.model_fields]
+            if len(unknown) > MAX_PROBLEMS:
+                names = ", ".join(repr(str(k)[:20]) for k in unknown[:5])
+                raise ValueError(f"{len(unknown)} unknown fields ({names}, ...)")
+        return data
 
     @field_validator("schema_version", mode="before")
     @classmethod
@@ -217,13 +250,32 @@ def error_location(loc: tuple[int | str, ...]) -> str:
     return out or "(document)"
 
 
-def describe_validation_error(exc: ValidationError) -> list[str]:
-    """One 'field: reason' line per problem, without echoing the whole input."""
+def describe_validation_error(exc: ValidationError, limit: int = MAX_PROBLEMS) -> list[str]:
+    """One 'field: reason' line per problem, without echoing the whole input; at most
+    `limit` of them, then one line saying how many more there are."""
     lines = []
-    for err in exc.errors(include_url=False, include_input=False):
+    for err in exc.errors(include_url=False, include_input=False)[:limit]:
         msg = str(err["msg"]).removeprefix("Value error, ")
         lines.append(f"{error_location(tuple(err['loc']))}: {msg}")
+    more = exc.error_count() - len(lines)
+    if more > 0:
+        lines.append(f"(document): {more} more problems not listed (only the first {limit} are)")
     return lines
+
+
+def impossible_shape(text: str | bytes) -> str | None:
+    """Why a JSON text cannot be a knowledge base by its size alone, or None: more objects
+    or arrays than 17 x 17 rules can hold. Counted on the text (fast, in C), so that a body
+    of a million cells is refused before it is parsed into a million objects."""
+    opening = (b"{", b"[") if isinstance(text, bytes) else ("{", "[")
+    objects, arrays = text.count(opening[0]), text.count(opening[1])  # type: ignore[arg-type]
+    if objects > MAX_OBJECTS_IN_TEXT or arrays > MAX_ARRAYS_IN_TEXT:
+        return (
+            f"(document): {objects} objects and {arrays} arrays: more than any knowledge "
+            f"base holds (at most {MAX_CELLS_PER_AXIS} x {MAX_CELLS_PER_AXIS} rules; "
+            f"{MAX_THRESHOLDS} thresholds per axis)"
+        )
+    return None
 
 
 def _reject_constant(name: str) -> float:
@@ -232,6 +284,9 @@ def _reject_constant(name: str) -> float:
 
 def parse_document(text: str, source: str = "knowledge base") -> KnowledgeBaseDocument:
     """Parse and validate a JSON document; raise KnowledgeBaseError naming what is wrong."""
+    too_big = impossible_shape(text)
+    if too_big:
+        raise KnowledgeBaseError(source, [too_big])
     try:
         data: Any = json.loads(text, parse_constant=_reject_constant)
     except RecursionError:
@@ -261,8 +316,11 @@ def load_document(path: str | Path) -> KnowledgeBaseDocument:
         raw = p.read_bytes()
     except OSError as exc:
         raise KnowledgeBaseError(str(p), [f"cannot read: {exc.strerror}"]) from None
+    raw = raw.removeprefix(b"\xef\xbb\xbf")  # a byte order mark is ignored (RFC 8259)
     if not raw.strip():
         raise KnowledgeBaseError(str(p), ["the file is empty"])
+    if raw.startswith((b"\xff\xfe", b"\xfe\xff")) or b"\x00" in raw[:4]:
+        raise KnowledgeBaseError(str(p), ["UTF-16 or UTF-32 text; JSON is UTF-8"])
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError:

@@ -15,6 +15,7 @@ and the version counter as a tombstone).
 
 from __future__ import annotations
 
+import functools
 import json
 import secrets
 from collections.abc import Callable, Collection, Iterator
@@ -242,7 +243,10 @@ def _encode(doc: KnowledgeBaseDocument) -> str:
     return json.dumps(doc.model_dump(mode="json"), separators=(",", ":"), sort_keys=False)
 
 
+@functools.lru_cache(maxsize=256)
 def _decode(raw: str) -> KnowledgeBaseDocument:
+    """A stored document, validated when it is first read and then served from memory: a
+    stored version never changes, and a document is immutable."""
     return validate_document(json.loads(raw), "stored knowledge base")
 
 

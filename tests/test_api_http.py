@@ -32,6 +32,7 @@ ROUTES = [
     ("/api/kbs/default/versions", {"GET", "HEAD"}),
     ("/api/kbs/default/versions/1/restore", {"POST"}),
     ("/api/kbs/default/infer", {"GET", "HEAD"}),
+    ("/api/kbs/import", {"POST"}),
 ]
 
 

@@ -2,10 +2,13 @@
 
 import copy
 import json
+import time
 
 import pytest
+from pydantic import ValidationError
 
 import kb
+from kb.document import MAX_PROBLEMS, describe_validation_error
 
 
 def base():
@@ -98,5 +101,34 @@ def test_document_round_trips_through_json():
 
 
 def test_deeply_nested_json_is_rejected_not_crashed():
-    with pytest.raises(kb.KnowledgeBaseError, match="nested too deeply"):
+    with pytest.raises(kb.KnowledgeBaseError, match="more than any knowledge base holds"):
         kb.parse_document("[" * 100_000 + "]" * 100_000, "deep.json")
+    with pytest.raises(kb.KnowledgeBaseError, match="nested too deeply"):
+        kb.parse_document("[" * 10_000 + "]" * 10_000, "deep.json")
+
+
+def test_an_impossible_shape_is_one_problem_found_before_any_cell_is_validated():
+    doc = kb.default_document().model_dump(mode="json")
+    cases = {
+        "cells": ({**doc, "rules": [[{}] * 349_000]}, "more than any knowledge base holds"),
+        "table": ({**doc, "rules": [[0] * 1000] * 1000}, "rules: List should have at most 17"),
+        "unknown": ({**doc, **{f"k{i}": 0 for i in range(50_000)}}, "50000 unknown fields"),
+    }
+    for name, (data, message) in cases.items():
+        t = time.perf_counter()
+        with pytest.raises(kb.KnowledgeBaseError) as exc:
+            kb.parse_document(json.dumps(data), name)
+        assert time.perf_counter() - t < 2.0, name
+        assert len(exc.value.problems) == 1 and message in exc.value.problems[0], name
+    # many real problems: the first MAX_PROBLEMS, then how many more
+    bad = {**doc, "rules": [[{"angular": {}, "linear": {}}] * 3] * 3}
+    with pytest.raises(kb.KnowledgeBaseError) as exc:
+        kb.validate_document(bad)
+    assert len(exc.value.problems) == 54  # 9 cells x 2 channels x 3 gains
+    with pytest.raises(ValidationError) as raw:
+        kb.KnowledgeBaseDocument.model_validate(bad)
+    lines = describe_validation_error(raw.value, limit=5)
+    assert len(lines) == 6 and lines[-1] == (
+        "(document): 49 more problems not listed (only the first 5 are)"
+    )
+    assert MAX_PROBLEMS == 100

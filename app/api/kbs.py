@@ -6,11 +6,13 @@ from __future__ import annotations
 import json
 import math
 import re
-from typing import Annotated, Any
+from collections.abc import Callable
+from typing import Annotated, Any, TypeVar
 
 from anyio import to_thread
-from fastapi import APIRouter, Body, Depends, Path, Query, Request, Response
+from fastapi import APIRouter, Path, Query, Request, Response
 from pydantic import BeforeValidator, ValidationError
+from starlette.convertors import StringConvertor, register_url_convertor
 
 from app.api.deps import Precondition, Store, quote_etag
 from app.errors import (
@@ -29,8 +31,8 @@ from app.schemas import (
     KnowledgeBaseList,
     KnowledgeBaseRead,
     KnowledgeBaseSummary,
-    KnowledgeBaseWrite,
     MatchedRule,
+    ReadOnlySent,
     Smoothing,
     VersionList,
     VersionRead,
@@ -42,15 +44,28 @@ from kb.document import (
     KnowledgeBaseError,
     describe_validation_error,
     dump_document,
+    impossible_shape,
 )
 from kb.inference import infer, wrap_angle
 from kb.store import DEFAULT_KB_ID, StoredKnowledgeBase, VersionInfo
+
+
+class KbIdSegment(StringConvertor):
+    """One path segment, but not `import`: /api/kbs/import is the import route, and no
+    knowledge base can have that id (ids are generated, or `default`), so a GET there is a
+    405 naming POST rather than a 404 for a knowledge base that cannot exist."""
+
+    regex = "(?!import(?:/|$))[^/]+"
+
+
+register_url_convertor("kb_id", KbIdSegment())
 
 router = APIRouter(prefix="/api/kbs", tags=["knowledge bases"], responses=COMMON_RESPONSES)
 
 ID_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
 MAX_VERSION = 2**31 - 1
 MAX_NESTING = 32  # a knowledge base nests 5 deep; deeper is not one
+T = TypeVar("T")
 MIN_DISTANCE_BAND_M = 1e-6
 """Narrower smoothing bands are refused: their weight cubics (~1/width^3) overflow."""
 MIN_ANGLE_BAND_DEG = math.degrees(1e-6)
@@ -89,11 +104,6 @@ VersionNumber = Annotated[
     BeforeValidator(_decimal_digits),
     Path(ge=1, le=MAX_VERSION, description="version number, from 1"),
 ]
-DocumentBody = Annotated[
-    KnowledgeBaseWrite,
-    Body(description="a knowledge-base document (the CLI's --kb file, or what GET returns)"),
-]
-
 ETAG_HEADER = {"ETag": {"description": "the current version's ETag", "schema": {"type": "string"}}}
 LOCATION_HEADER = {
     "Location": {"description": "URL of the new knowledge base", "schema": {"type": "string"}}
@@ -105,6 +115,13 @@ JSON_DOCUMENT_BODY: dict[str, Any] = {
             "schema": {"$ref": "#/components/schemas/KnowledgeBaseDocument"},
             "example": table1_example(),
         }
+    },
+}
+WRITE_BODY: dict[str, Any] = {
+    "required": True,
+    "description": "a knowledge-base document (the CLI's --kb file, or what GET returns)",
+    "content": {
+        "application/json": {"schema": {"$ref": "#/components/schemas/KnowledgeBaseWrite"}}
     },
 }
 MERGE_PATCH_BODY: dict[str, Any] = {
@@ -163,24 +180,6 @@ def strict_document(data: Any, source: str) -> KnowledgeBaseDocument:
         raise KnowledgeBaseError(source, describe_validation_error(exc)) from None
 
 
-async def _strict_body(request: Request) -> KnowledgeBaseWrite | None:
-    """The POST/PUT body validated strictly. FastAPI's own (lax) validation of the body
-    parameter reports a body that is not JSON; this one catches what lax validation lets by."""
-    try:
-        data = await request.json()
-    except Exception:
-        return None
-    if not isinstance(data, dict):
-        return None
-    try:
-        return KnowledgeBaseWrite.model_validate(data, strict=True)
-    except ValidationError as exc:
-        raise KnowledgeBaseError("body", describe_validation_error(exc)) from None
-
-
-StrictBody = Annotated[KnowledgeBaseWrite | None, Depends(_strict_body)]
-
-
 def _check_read_only(data: dict[str, Any], kb_id: str | None) -> None:
     sent = data.get("id")
     if kb_id is not None and sent is not None and sent != kb_id:
@@ -189,17 +188,29 @@ def _check_read_only(data: dict[str, Any], kb_id: str | None) -> None:
         )
 
 
-def _parse_json_body(raw: bytes) -> Any:
-    """A JSON body for the endpoints that read it themselves (merge patch, import).
+UTF8_BOM = b"\xef\xbb\xbf"
+
+
+def _parse_json_body(
+    raw: bytes, *, empty: tuple[int, str] | None = None, merge: bool = False
+) -> Any:
+    """A JSON body, by one rule for every endpoint that takes one: UTF-8 (RFC 8259), a
+    leading byte order mark ignored; UTF-16 or UTF-32 is refused.
 
     NaN and infinities parse here and are rejected by the document's validation, which names
     the field they are in."""
+    raw = raw.removeprefix(UTF8_BOM)
+    if raw.startswith((b"\xff\xfe", b"\xfe\xff")) or b"\x00" in raw[:4]:
+        raise ApiError(400, ["(body): not UTF-8 text (UTF-16 or UTF-32; JSON is UTF-8)"])
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError:
         raise ApiError(400, ["(body): not UTF-8 text"]) from None
     if not text.strip():
-        raise ApiError(400, ["(body): empty; a JSON document is required"])
+        status, problem = empty or (400, "(body): empty; a JSON document is required")
+        raise ApiError(status, [problem])
+    if not merge and (too_big := impossible_shape(raw)):
+        raise ApiError(422, [too_big])
     try:
         data = json.loads(text)
     except json.JSONDecodeError as exc:
@@ -211,20 +222,57 @@ def _parse_json_body(raw: bytes) -> Any:
         raise ApiError(400, ["(body): nested too deeply to be a knowledge base"]) from None
     except ValueError as exc:  # e.g. an integer with too many digits
         raise ApiError(400, [f"(body): {exc}"]) from None
-    if _depth(data) > MAX_NESTING:
+    if merge and _object_depth(data) > MAX_NESTING:  # merge_patch recurses into objects
         raise ApiError(400, ["(body): nested too deeply to be a knowledge base"])
     return data
 
 
-def _depth(data: Any) -> int:
+def _is_json(request: Request) -> bool:
+    media = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    return media == "application/json" or (media.startswith("application/") and
+                                            media.endswith("+json"))  # fmt: skip
+
+
+def _document_from_body(raw: bytes, kb_id: str | None, source: str) -> KnowledgeBaseDocument:
+    """Parse and validate a POST or PUT body, once: the read-only fields GET adds are checked
+    (`id` must match the path) and dropped, the rest is the document, validated strictly."""
+    data = _parse_json_body(raw, empty=(422, "(body): a JSON document is required"))
+    if not isinstance(data, dict):
+        raise ApiError(422, ["(body): must be a JSON object"])
+    sent = {k: data[k] for k in READ_ONLY_FIELDS if k in data}
+    try:
+        ReadOnlySent.model_validate(sent)
+    except ValidationError as exc:
+        raise KnowledgeBaseError(source, describe_validation_error(exc)) from None
+    _check_read_only(data, kb_id)
+    return strict_document({k: v for k, v in data.items() if k not in READ_ONLY_FIELDS}, source)
+
+
+async def off_the_loop(request: Request, work: Callable[[], T]) -> T:
+    """Run CPU-bound work (parsing and validating a body) in a worker thread, a few at a time
+    (app.state.validation_limiter), so that the event loop keeps answering meanwhile."""
+    limiter = getattr(request.app.state, "validation_limiter", None)
+    return await to_thread.run_sync(work, limiter=limiter)
+
+
+async def document_body(
+    request: Request, kb_id: str | None = None, source: str = "body"
+) -> KnowledgeBaseDocument:
+    if not _is_json(request):
+        raise ApiError(422, ["(body): must be a JSON object (Content-Type: application/json)"])
+    raw = await request.body()
+    return await off_the_loop(request, lambda: _document_from_body(raw, kb_id, source))
+
+
+def _object_depth(data: Any) -> int:
+    """How deep objects nest in objects (what merge_patch recurses into); lists are not
+    walked, so that a large table costs nothing here."""
     deepest, stack = 0, [(data, 1)]
     while stack:
         node, d = stack.pop()
-        deepest = max(deepest, d)
         if isinstance(node, dict):
-            stack.extend((v, d + 1) for v in node.values())
-        elif isinstance(node, list):
-            stack.extend((v, d + 1) for v in node)
+            deepest = max(deepest, d)
+            stack.extend((v, d + 1) for v in node.values() if isinstance(v, dict))
     return deepest
 
 
@@ -263,14 +311,14 @@ def list_kbs(store: Store) -> KnowledgeBaseList:
     "",
     status_code=201,
     summary="Create a knowledge base from a document",
+    openapi_extra={"requestBody": WRITE_BODY},
     responses={201: {"headers": {**ETAG_HEADER, **LOCATION_HEADER}}, **BODY_RESPONSES},
 )
-def create_kb(
-    body: DocumentBody, strict: StrictBody, store: Store, request: Request, response: Response
-) -> KnowledgeBaseRead:
+async def create_kb(store: Store, request: Request, response: Response) -> KnowledgeBaseRead:
     """The body is a knowledge-base document; read-only fields (as GET returns them) are
     ignored, so GET's output can be posted to copy a knowledge base."""
-    kb = store.create((strict or body).document())
+    doc = await document_body(request)
+    kb = await to_thread.run_sync(lambda: store.create(doc))
     return _created(response, request, kb)
 
 
@@ -284,8 +332,8 @@ def create_kb(
 async def import_kb(store: Store, request: Request, response: Response) -> KnowledgeBaseRead:
     """The body is the file's bytes, exactly as `GET /api/kbs/{id}/export` wrote them or
     as the CLI's --kb reads them (any Content-Type). Creates a new knowledge base."""
-    data = _parse_json_body(await request.body())
-    doc = strict_document(data, "import")
+    raw = await request.body()
+    doc = await off_the_loop(request, lambda: strict_document(_parse_json_body(raw), "import"))
     kb = await to_thread.run_sync(lambda: store.create(doc, action="import"))
     return _created(response, request, kb)
 
@@ -317,7 +365,7 @@ def recreate_default(
 
 
 @router.get(
-    "/{kb_id}",
+    "/{kb_id:kb_id}",
     name="get_kb",
     summary="Read a knowledge base",
     responses={200: {"headers": ETAG_HEADER}, **NOT_FOUND},
@@ -328,8 +376,9 @@ def get_kb(kb_id: KbId, store: Store, response: Response) -> KnowledgeBaseRead:
 
 
 @router.put(
-    "/{kb_id}",
+    "/{kb_id:kb_id}",
     summary="Replace a knowledge base (needs If-Match)",
+    openapi_extra={"requestBody": WRITE_BODY},
     responses={
         200: {"headers": ETAG_HEADER},
         **NOT_FOUND,
@@ -337,22 +386,16 @@ def get_kb(kb_id: KbId, store: Store, response: Response) -> KnowledgeBaseRead:
         **BODY_RESPONSES,
     },
 )
-def replace_kb(
-    kb_id: KbId,
-    body: DocumentBody,
-    strict: StrictBody,
-    store: Store,
-    if_match: Precondition,
-    response: Response,
+async def replace_kb(
+    kb_id: KbId, store: Store, if_match: Precondition, request: Request, response: Response
 ) -> KnowledgeBaseRead:
-    body = strict or body
-    _check_read_only(body.model_dump(include={"id"}), kb_id)
-    kb = store.replace(kb_id, body.document(), if_match)
+    doc = await document_body(request, kb_id)
+    kb = await to_thread.run_sync(lambda: store.replace(kb_id, doc, if_match))
     return _with_etag(response, kb)
 
 
 @router.patch(
-    "/{kb_id}",
+    "/{kb_id:kb_id}",
     summary="Change part of a knowledge base with a JSON merge patch (needs If-Match)",
     openapi_extra={"requestBody": MERGE_PATCH_BODY},
     responses={
@@ -378,7 +421,8 @@ async def patch_kb(
                 f"application/json (got {media or 'none'!r})"
             ],
         )
-    patch = _parse_json_body(await request.body())
+    raw = await request.body()
+    patch = await off_the_loop(request, lambda: _parse_json_body(raw, merge=True))
     if not isinstance(patch, dict):
         raise ApiError(422, ["(body): a merge patch of a knowledge base must be a JSON object"])
     _check_read_only(patch, kb_id)
@@ -392,7 +436,7 @@ async def patch_kb(
 
 
 @router.delete(
-    "/{kb_id}",
+    "/{kb_id:kb_id}",
     status_code=204,
     summary="Delete a knowledge base (needs If-Match)",
     responses={**NOT_FOUND, **PRECONDITION_RESPONSES},
@@ -404,19 +448,21 @@ def delete_kb(kb_id: KbId, store: Store, if_match: Precondition) -> Response:
     return Response(status_code=204)
 
 
-@router.get("/{kb_id}/versions", summary="The version history, oldest first", responses=NOT_FOUND)
+@router.get(
+    "/{kb_id:kb_id}/versions", summary="The version history, oldest first", responses=NOT_FOUND
+)
 def list_versions(kb_id: KbId, store: Store) -> VersionList:
     return VersionList(items=[_version_summary(v) for v in store.versions(kb_id)])
 
 
-@router.get("/{kb_id}/versions/{n}", summary="Read version n", responses=NOT_FOUND)
+@router.get("/{kb_id:kb_id}/versions/{n}", summary="Read version n", responses=NOT_FOUND)
 def get_version(kb_id: KbId, n: VersionNumber, store: Store) -> VersionRead:
     v = store.version(kb_id, n)
     return VersionRead(**_version_summary(v).model_dump(), document=v.document)
 
 
 @router.post(
-    "/{kb_id}/versions/{n}/restore",
+    "/{kb_id:kb_id}/versions/{n}/restore",
     summary="Restore version n as a new version (needs If-Match)",
     responses={
         200: {"headers": ETAG_HEADER},
@@ -436,7 +482,7 @@ def restore_version(
 
 
 @router.get(
-    "/{kb_id}/export",
+    "/{kb_id:kb_id}/export",
     summary="Export as a JSON file (the CLI's --kb format)",
     response_class=Response,
     responses={
@@ -461,7 +507,7 @@ def export_kb(kb_id: KbId, store: Store) -> Response:
 
 
 @router.get(
-    "/{kb_id}/infer", summary="The rule and gains in force at (e_l, e_a)", responses=NOT_FOUND
+    "/{kb_id:kb_id}/infer", summary="The rule and gains in force at (e_l, e_a)", responses=NOT_FOUND
 )
 def infer_gains(
     kb_id: KbId,
