@@ -98,3 +98,28 @@ def test_schema_version_true_is_not_the_number_1(client: TestClient) -> None:
         assert any(p.startswith("schema_version: ") for p in r.json()["problems"])
     with pytest.raises(kb.KnowledgeBaseError, match="schema_version"):
         kb.validate_document({**table1(), "schema_version": True})
+
+
+WRITES = [("POST", "/api/kbs"), ("PUT", "/api/kbs/default"), ("POST", "/api/kbs/import")]
+
+
+@pytest.mark.parametrize(("method", "path"), WRITES)
+def test_one_encoding_rule_for_every_body_utf8_with_an_optional_bom(
+    client: TestClient, method: str, path: str, tmp_path: Any
+) -> None:
+    text = json.dumps({**table1(), "name": "Täbelle"}, ensure_ascii=False)
+    headers = {"content-type": "application/json", "If-Match": "*"}
+    ok = client.request(method, path, content=b"\xef\xbb\xbf" + text.encode(), headers=headers)
+    assert ok.status_code in (200, 201), ok.text
+    assert ok.json()["name"] == "Täbelle"
+    for encoding in ("utf-16", "utf-16-le", "utf-16-be", "utf-32", "latin-1"):
+        r = client.request(method, path, content=text.encode(encoding), headers=headers)
+        assert r.status_code == 400, (encoding, r.text)
+        assert r.json()["problems"][0].startswith("(body): not UTF-8 text"), encoding
+    # the CLI's --kb file, by the same rule
+    f = tmp_path / "kb.json"
+    f.write_bytes(b"\xef\xbb\xbf" + text.encode())
+    assert kb.load_document(f).name == "Täbelle"
+    f.write_bytes(text.encode("utf-16"))
+    with pytest.raises(kb.KnowledgeBaseError, match="UTF-16 or UTF-32"):
+        kb.load_document(f)
