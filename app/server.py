@@ -2,13 +2,41 @@
 
 from __future__ import annotations
 
+import logging
 import sys
 
 import uvicorn
 
 from app.main import create_app
+from app.protocol import guarded_protocol
 from app.settings import Settings
 from kb.store import KnowledgeBaseStore, StoreError, normalize_db_url
+
+FILES_IN_RESERVE = 64
+"""Open files kept for the database, the log and the listening socket."""
+
+
+def connection_bound(settings: Settings) -> int:
+    """EXPERTPID_MAX_CONNECTIONS, capped below the soft limit of open files (RLIMIT_NOFILE)
+    so that accept() never fails with "Too many open files"."""
+    try:
+        import resource
+
+        soft, _hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    except (ImportError, OSError):
+        return settings.max_connections
+    if soft == resource.RLIM_INFINITY:
+        return settings.max_connections
+    cap = max(1, soft - FILES_IN_RESERVE)
+    if settings.max_connections > cap:
+        logging.getLogger("uvicorn.error").warning(
+            "EXPERTPID_MAX_CONNECTIONS=%d is above what %d open files allow: %d connections",
+            settings.max_connections,
+            soft,
+            cap,
+        )
+        return cap
+    return settings.max_connections
 
 
 def serve(host: str | None = None, port: int | None = None, db_url: str | None = None) -> int:
@@ -38,7 +66,13 @@ def serve(host: str | None = None, port: int | None = None, db_url: str | None =
         return 1
     app = create_app(settings)
     config = uvicorn.Config(
-        app, host=settings.host, port=settings.port, log_level=settings.log_level.lower()
+        app,
+        host=settings.host,
+        port=settings.port,
+        log_level=settings.log_level.lower(),
+        http=guarded_protocol(
+            settings.header_timeout_s, settings.body_timeout_s, connection_bound(settings)
+        ),
     )
     server = uvicorn.Server(config)
     server.run()

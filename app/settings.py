@@ -31,6 +31,27 @@ class Settings(BaseSettings):
     max_body_bytes: int = Field(
         1_048_576, ge=1024, description="largest request body accepted (413 above it)"
     )
+    header_timeout_s: float = Field(
+        10.0,
+        gt=0,
+        le=3600,
+        description="a connection whose next request's headers do not arrive within this "
+        "is closed (408 when part of them came)",
+    )
+    body_timeout_s: float = Field(
+        30.0,
+        gt=0,
+        le=3600,
+        description="a request whose body does not arrive within this (counted from its "
+        "headers) is closed with 408",
+    )
+    max_connections: int = Field(
+        1000,
+        ge=1,
+        le=1_000_000,
+        description="connections open at once; above it the one idle longest is closed, or "
+        "the new one refused with 503 (capped below the process's open-file limit)",
+    )
     validation_threads: int = Field(
         2,
         ge=1,

@@ -4,6 +4,7 @@ make the answer or the validation huge, while the event loop must keep answering
 from __future__ import annotations
 
 import json
+import socket
 import threading
 import time
 from pathlib import Path
@@ -104,3 +105,127 @@ def test_huge_bodies_get_a_short_answer_in_bounded_memory_and_health_keeps_answe
             f"server peak memory grew {grown_mb:.0f} MB"
         )
     server.stop()
+
+
+def connect(server: ServerProcess) -> socket.socket:
+    host, port = server.base_url.removeprefix("http://").split(":")
+    s = socket.create_connection((host, int(port)), timeout=30)
+    return s
+
+
+def read_until_closed(s: socket.socket, timeout_s: float) -> tuple[bytes, float]:
+    """What the server sends until it closes the connection, and when it closed it."""
+    t0 = time.monotonic()
+    s.settimeout(timeout_s)
+    data = b""
+    while True:
+        chunk = s.recv(65536)
+        if not chunk:
+            return data, time.monotonic() - t0
+        data += chunk
+
+
+def guarded_server(factory: list[ServerProcess], tmp_path: Path, **env: str) -> ServerProcess:
+    settings = {
+        "EXPERTPID_HEADER_TIMEOUT_S": "1",
+        "EXPERTPID_BODY_TIMEOUT_S": "1.5",
+        "EXPERTPID_MAX_CONNECTIONS": "40",
+        **env,
+    }
+    server = ServerProcess(f"sqlite:///{tmp_path / 'kb.db'}", tmp_path, settings).start()
+    factory.append(server)
+    return server
+
+
+STALLS = {
+    "sends nothing": (b"", b""),
+    "half its headers": (b"GET /api/health HTTP/1.1\r\nHost: x\r\n", b"408"),
+    "a body it never sends": (
+        b"POST /api/kbs HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+        b'Content-Length: 1000\r\n\r\n{"name":',
+        b"408",
+    ),
+    "idles after a response": (b"GET /api/health HTTP/1.1\r\nHost: x\r\n\r\n", b"200"),
+}
+
+
+def test_a_connection_whose_request_does_not_arrive_is_closed_in_bounded_time(
+    server_factory: list[ServerProcess],  # noqa: F811
+    tmp_path: Path,
+) -> None:
+    server = guarded_server(server_factory, tmp_path)
+    sockets = {}
+    for name, (sent, _) in STALLS.items():
+        sockets[name] = connect(server)
+        sockets[name].sendall(sent)
+    for name, (_, answer) in STALLS.items():
+        data, after_s = read_until_closed(sockets[name], timeout_s=20)
+        assert after_s < 10, (name, after_s)
+        if answer:
+            assert data.startswith(b"HTTP/1.1 " + answer), (name, data[:80])
+        else:
+            assert data == b"", (name, data[:80])
+        sockets[name].close()
+    assert httpx.get(server.base_url + "/api/health").status_code == 200
+    server.stop()
+    log = "".join(server.log)
+    assert log.count("request headers did not arrive within 1 s") == 1, log
+    assert log.count("request body did not arrive within 1.5 s") == 1, log
+
+
+def test_idle_connections_cannot_lock_the_server_out(
+    server_factory: list[ServerProcess],  # noqa: F811
+    tmp_path: Path,
+) -> None:
+    """Five times the connection bound of idle connections: the server keeps answering (the
+    idle ones are closed first), holds no more files than the bound allows, logs once."""
+    server = guarded_server(server_factory, tmp_path, EXPERTPID_HEADER_TIMEOUT_S="60")
+    assert server.proc is not None
+    idle = [connect(server) for _ in range(200)]
+    for s in idle[:100]:
+        s.sendall(b"GET /api/health HTTP/1.1\r\n")  # half a request
+    time.sleep(0.5)  # let the server accept them all
+    t = time.perf_counter()
+    r = httpx.get(server.base_url + "/api/health", timeout=10)
+    assert r.status_code == 200 and time.perf_counter() - t < 2
+    open_files = len(list(Path(f"/proc/{server.proc.pid}/fd").iterdir()))
+    assert open_files < 40 + 64, open_files
+    closed = 0
+    for s in idle:
+        s.settimeout(0.01)
+        try:
+            closed += s.recv(1) == b""
+        except ConnectionResetError:  # closed with the half request unread
+            closed += 1
+        except TimeoutError:  # still open
+            pass
+        s.close()
+    assert closed >= 200 - 40
+    server.stop()
+    log = "".join(server.log)
+    assert log.count("closed the one idle longest") == 1, log
+    assert "Too many open files" not in log
+
+
+def test_when_every_connection_is_busy_a_new_one_gets_503(
+    server_factory: list[ServerProcess],  # noqa: F811
+    tmp_path: Path,
+) -> None:
+    server = guarded_server(server_factory, tmp_path, EXPERTPID_BODY_TIMEOUT_S="3")
+    busy = []
+    for _ in range(40):  # each announces a body and sends it slowly: busy, not idle
+        s = connect(server)
+        s.sendall(b"POST /api/kbs HTTP/1.1\r\nHost: x\r\nContent-Length: 100\r\n\r\n{")
+        busy.append(s)
+    time.sleep(0.5)
+    refused = connect(server)
+    refused.sendall(b"GET /api/health HTTP/1.1\r\nHost: x\r\n\r\n")
+    data, _ = read_until_closed(refused, timeout_s=10)
+    assert data.startswith(b"HTTP/1.1 503"), data[:80]
+    for s in busy:  # the body deadline frees them
+        data, after_s = read_until_closed(s, timeout_s=20)
+        assert data.startswith(b"HTTP/1.1 408") and after_s < 10
+        s.close()
+    assert httpx.get(server.base_url + "/api/health").status_code == 200
+    server.stop()
+    assert "".join(server.log).count("all busy: refused a new one with 503") == 1
