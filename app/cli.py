@@ -7,62 +7,24 @@ on stderr and exit status 2, never a traceback.
 from __future__ import annotations
 
 import argparse
+import csv
+import io
 import json
 import math
+import os
 import sys
 from collections.abc import Sequence
-from dataclasses import replace
 from typing import Any
 
-from sim.controllers import CONTROLLER_NAMES, SMOOTHING_MODES
+from pydantic import ValidationError
+from pydantic.fields import FieldInfo
+
+from app.options import MAX_PERIODS, RunOptions, check_periods
+from sim.controllers import CONTROLLER_NAMES
 
 
 class CliError(Exception):
     """A user error: printed as one message, exit status 2."""
-
-
-def _floats(text: str, n: int, what: str) -> tuple[float, ...]:
-    parts = text.split(",")
-    if len(parts) != n:
-        raise argparse.ArgumentTypeError(f"{what}: expected {n} comma-separated numbers")
-    try:
-        values = tuple(float(p) for p in parts)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{what}: {text!r} is not {n} numbers") from None
-    if not all(math.isfinite(v) for v in values):
-        raise argparse.ArgumentTypeError(f"{what}: numbers must be finite")
-    return values
-
-
-def _gains(text: str) -> tuple[float, ...]:
-    values = _floats(text, 6, "--pid-gains")
-    if not all(0.0 <= v <= 100.0 for v in values):
-        raise argparse.ArgumentTypeError("--pid-gains: each gain must be in [0, 100]")
-    return values
-
-
-def _finite(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not math.isfinite(v):
-        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
-    return v
-
-
-def _positive(text: str) -> float:
-    v = _finite(text)
-    if v <= 0.0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be > 0")
-    return v
-
-
-def _non_negative(text: str) -> float:
-    v = _finite(text)
-    if v < 0.0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be >= 0")
-    return v
 
 
 def _whole(low: int, high: int | None = None) -> Any:
@@ -73,154 +35,146 @@ def _whole(low: int, high: int | None = None) -> Any:
             v = int(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
-        if v < low or (high is not None and v >= high):
-            bound = f"must be >= {low}" if high is None else f"must be in [{low}, {high})"
-            raise argparse.ArgumentTypeError(f"{text!r} {bound}")
+        if v < low:
+            raise argparse.ArgumentTypeError(f"{text!r} must be >= {low}")
+        if high is not None and v >= high:
+            raise argparse.ArgumentTypeError(f"{text!r} must be <= {high - 1}")
         return v
 
     return parse
 
 
-_count = _whole(1)
-_seed = _whole(0, 2**63)
+MAX_BENCH_SCENARIOS = 100_000
+MAX_SWEEP_VALUES = 20
+MAX_CSV_FILE_BYTES = 128 << 20
+"""A recorded trajectory larger than this is refused unread (2,000,000 rows of 64 bytes)."""
+
+# -- the run's options, derived from app.options.RunOptions ---------------------------------
+
+FLAG_SPELLINGS: dict[str, str] = {}
+"""Field -> flag where the flag is not the field's name without its unit suffix."""
+_UNIT_SUFFIXES = ("_m_s", "_rad_s", "_deg", "_hz", "_m", "_s")
+LIST_FIELDS = ("start", "offset", "pid_gains")
 
 
-def _add_scenario_options(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("scenario")
-    g.add_argument(
-        "--scenario",
-        default="rear",
-        metavar="NAME|FILE.csv",
-        help="rear (default), random, line, circle, lateral, or a CSV trajectory "
-        "with the header t,x,y[,z] in seconds and metres",
-    )
-    g.add_argument("--kb", metavar="FILE.json", help="knowledge base (default: Table 1)")
-    g.add_argument(
-        "--start",
-        type=lambda s: _floats(s, 3, "--start"),
-        default=(0.0, 0.0, 0.0),
-        metavar="X,Y,YAW_DEG",
-        help="UGV start pose (default 0,0,0)",
-    )
-    g.add_argument(
-        "--offset",
-        type=lambda s: _floats(s, 2, "--offset"),
-        default=(0.0, 0.0),
-        metavar="DX,DY",
-        help="formation offset from the UAV, world frame [m]",
-    )
-    g.add_argument(
-        "--duration",
-        type=_positive,
-        metavar="S",
-        help="simulated seconds (default 20; a CSV runs to its last time stamp)",
-    )
-    g.add_argument("--seed", type=_seed, default=0, help="seed of random scenarios and noise")
-    g.add_argument(
-        "--dt", type=_positive, default=0.02, metavar="S", help="control period (default 0.02 s)"
-    )
-    c = p.add_argument_group("controller")
-    c.add_argument(
-        "--smoothing",
-        choices=SMOOTHING_MODES,
-        default="error",
-        help="expert-smooth: cubic in the error domain (default) or in time",
-    )
-    c.add_argument(
-        "--distance-band",
-        type=_non_negative,
-        default=1.0,
-        metavar="M",
-        help="error-domain band width around each e_l threshold (default 1 m)",
-    )
-    c.add_argument(
-        "--angle-band",
-        type=_non_negative,
-        default=20.0,
-        metavar="DEG",
-        help="error-domain band width around each |e_a| threshold (default 20 deg)",
-    )
-    c.add_argument(
-        "--window",
-        type=_positive,
-        default=0.5,
-        metavar="S",
-        help="time-domain smoothing window (default 0.5 s)",
-    )
-    c.add_argument(
-        "--pid-gains",
-        type=_gains,
-        metavar="KPA,KIA,KDA,KPL,KIL,KDL",
-        help="gains of the traditional PID (default 0.3,0.1,0.08,0.2,0,0)",
-    )
-    v = p.add_argument_group("vehicle and platform")
-    v.add_argument(
-        "--command-scale",
-        type=_positive,
-        metavar="K",
-        help="driver scale: m/s per unit of u_linear, rad/s per unit of u_angular (default 4)",
-    )
-    v.add_argument(
-        "--speed-max",
-        type=_positive,
-        metavar="M_S",
-        help="driver's linear speed limit (default 0.8 m/s)",
-    )
-    v.add_argument(
-        "--turn-rate-max",
-        type=_positive,
-        metavar="RAD_S",
-        help="driver's turn-rate limit (default 3 rad/s)",
-    )
-    v.add_argument(
-        "--pose-noise",
-        type=_non_negative,
-        default=0.0,
-        metavar="M",
-        help="motion-capture position noise, std (default 0)",
-    )
-    v.add_argument(
-        "--yaw-noise",
-        type=_non_negative,
-        default=0.0,
-        metavar="DEG",
-        help="motion-capture yaw noise, std (default 0)",
-    )
-    v.add_argument(
-        "--mocap-rate",
-        type=_positive,
-        metavar="HZ",
-        help="motion-capture rate (default: every control period)",
-    )
-    v.add_argument(
-        "--latency",
-        type=_non_negative,
-        default=0.0,
-        metavar="S",
-        help="command latency (default 0)",
-    )
-    v.add_argument(
-        "--floor-noise",
-        type=_non_negative,
-        default=0.0,
-        metavar="STD",
-        help="floor unevenness: relative std of wheel ground speed (default 0)",
-    )
-    m = p.add_argument_group("metrics")
-    m.add_argument(
-        "--tolerance",
-        type=_positive,
-        default=0.1,
-        metavar="M",
-        help="settling tolerance of the time cost (default 0.1 m)",
-    )
-    m.add_argument(
-        "--steady-window",
-        type=_positive,
-        default=2.0,
-        metavar="S",
-        help="steady-state window at the end of the run (default 2 s)",
-    )
+def flag_of(field: str) -> str:
+    """distance_band_m -> --distance-band, speed_max_m_s -> --speed-max, dt_s -> --dt."""
+    if field in FLAG_SPELLINGS:
+        return FLAG_SPELLINGS[field]
+    name = field
+    for suffix in _UNIT_SUFFIXES:
+        if name.endswith(suffix):
+            name = name.removesuffix(suffix)
+            break
+    return "--" + name.replace("_", "-")
+
+
+def _extra(info: FieldInfo) -> dict[str, Any]:
+    extra = info.json_schema_extra
+    return extra if isinstance(extra, dict) else {}
+
+
+def _default_text(value: Any, unit: str) -> str:
+    if isinstance(value, tuple):
+        return ",".join(f"{v:g}" for v in value)
+    if isinstance(value, float):
+        return f"{value:g}" + (f" {unit}" if unit and "," not in unit else "")
+    return str(value)
+
+
+def _add_run_options(p: argparse.ArgumentParser, exclude: tuple[str, ...] = ()) -> None:
+    """One flag per field of RunOptions (its help, metavar, choices and default from the
+    field); each is read as text here and validated through RunOptions (_run_options)."""
+    groups: dict[str, Any] = {}
+    for name, info in RunOptions.model_fields.items():
+        if name in exclude:
+            continue
+        extra = _extra(info)
+        group_name = str(extra.get("group", "scenario"))
+        if group_name not in groups:
+            groups[group_name] = p.add_argument_group(group_name)
+            if group_name == "scenario":
+                groups[group_name].add_argument(
+                    "--kb", metavar="FILE.json", help="knowledge base (default: Table 1)"
+                )
+        help_text = info.description or ""
+        if info.default is not None and "default" not in help_text:
+            help_text += f" (default {_default_text(info.default, str(extra.get('unit', '')))})"
+        kw: dict[str, Any] = {"dest": name, "default": None, "help": help_text}
+        if "choices" in extra:
+            kw["choices"] = extra["choices"]
+        else:
+            kw["metavar"] = extra.get("metavar", name.upper())
+        groups[group_name].add_argument(flag_of(name), **kw)
+
+
+def _parse_value(name: str, info: FieldInfo, text: str) -> Any:
+    """The text of a flag as the Python value RunOptions validates (a number stays a
+    number: RunOptions checks its bounds and says what is wrong)."""
+    flag = flag_of(name)
+    default = info.default
+    if name in LIST_FIELDS:
+        n = len(default)
+        parts = text.split(",")
+        if len(parts) != n:
+            raise CliError(f"{flag}: expected {n} comma-separated numbers, got {text!r}")
+        try:
+            return tuple(float(part) for part in parts)
+        except ValueError:
+            raise CliError(f"{flag}: {text!r} is not {n} numbers") from None
+    if info.annotation is int:
+        try:
+            return int(text)
+        except ValueError:
+            raise CliError(f"{flag}: {text!r} is not a whole number") from None
+    if info.annotation is str:
+        return text
+    try:
+        return float(text)
+    except ValueError:
+        raise CliError(f"{flag}: {text!r} is not a number") from None
+
+
+_BOUND_WORDS = {"greater_than": ">", "greater_than_equal": ">=", "less_than": "<",
+                "less_than_equal": "<="}  # fmt: skip
+
+
+def _describe_option_error(err: Any) -> str:
+    """One pydantic error of RunOptions as `--flag: reason`, in the CLI's words."""
+    loc = tuple(err.get("loc", ()))
+    msg = str(err.get("msg", "invalid")).removeprefix("Value error, ")
+    if not loc:  # a check across fields names its field first: "duration_s: ..."
+        field, _, rest = msg.partition(": ")
+        if field in RunOptions.model_fields:
+            return f"{flag_of(field)}: {rest}"
+        return msg
+    flag = flag_of(str(loc[0]))
+    kind = err.get("type", "")
+    if kind in _BOUND_WORDS:
+        bound = next(iter(err.get("ctx", {}).values()), "?")
+        reason = (
+            f"must be {_BOUND_WORDS[kind]} {bound:g}" if isinstance(bound, float | int) else msg
+        )
+    elif kind == "finite_number":
+        reason = "must be a finite number"
+    else:
+        reason = msg
+    where = f" (value {int(loc[1]) + 1})" if len(loc) > 1 and isinstance(loc[1], int) else ""
+    return f"{flag}{where}: {reason}"
+
+
+def _run_options(args: argparse.Namespace, **fixed: Any) -> RunOptions:
+    """The flags given, validated through RunOptions; CliError `--flag: reason` else."""
+    values: dict[str, Any] = {}
+    for name, info in RunOptions.model_fields.items():
+        text = getattr(args, name, None)
+        if text is not None:
+            values[name] = _parse_value(name, info, text)
+    values.update(fixed)
+    try:
+        return RunOptions.model_validate(values)
+    except ValidationError as exc:
+        raise CliError("; ".join(_describe_option_error(e) for e in exc.errors())) from None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -232,7 +186,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     serve = sub.add_parser("serve", help="start the web app (REST API, knowledge-base library)")
     serve.add_argument("--host", default=None, help="interface to bind (default 127.0.0.1)")
-    serve.add_argument("--port", type=int, default=None, help="port (default 8000)")
+    serve.add_argument(
+        "--port", type=_whole(0, 65536), default=None, help="port (default 8000; 0: any free)"
+    )
     serve.add_argument(
         "--db",
         default=None,
@@ -242,19 +198,13 @@ def build_parser() -> argparse.ArgumentParser:
     serve.set_defaults(handler=_serve)
 
     run = sub.add_parser("run", help="simulate one controller on a scenario, print its metrics")
-    _add_scenario_options(run)
-    run.add_argument(
-        "--controller",
-        choices=CONTROLLER_NAMES,
-        default="expert-smooth",
-        help="default expert-smooth",
-    )
+    _add_run_options(run)
     run.add_argument("--trace", metavar="FILE.csv", help="write one row per control period")
     run.add_argument("--json", action="store_true", help="print the metrics as JSON")
     run.set_defaults(handler=_run)
 
     compare = sub.add_parser("compare", help="the three controllers on one scenario (Table 2)")
-    _add_scenario_options(compare)
+    _add_run_options(compare, exclude=("controller",))
     compare.add_argument("--json", action="store_true", help="print the comparison as JSON")
     compare.set_defaults(handler=_compare)
 
@@ -262,7 +212,7 @@ def build_parser() -> argparse.ArgumentParser:
         "sweep",
         help="where the paper's direction holds: a grid of the command scale and the speed limit",
     )
-    _add_scenario_options(sweep)
+    _add_run_options(sweep, exclude=("controller",))
     sweep.add_argument(
         "--scales",
         default="1,2,3,4,5,6,8",
@@ -279,66 +229,158 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.set_defaults(handler=_sweep)
 
     bench = sub.add_parser("bench", help="throughput of the batch engine and the single path")
-    bench.add_argument("--scenarios", type=_count, default=10_000, metavar="N")
-    bench.add_argument("--steps", type=_count, default=3_000, metavar="S")
+    bench.add_argument(
+        "--scenarios",
+        type=_whole(1, MAX_BENCH_SCENARIOS + 1),
+        default=10_000,
+        metavar="N",
+        help=f"robots in the batch (default 10000, at most {MAX_BENCH_SCENARIOS})",
+    )
+    bench.add_argument(
+        "--steps",
+        type=_whole(1, MAX_PERIODS + 1),
+        default=3_000,
+        metavar="S",
+        help=f"control periods (default 3000, at most {MAX_PERIODS})",
+    )
     bench.add_argument("--json", action="store_true")
     bench.set_defaults(handler=_bench)
     return parser
 
 
-def _spec(args: argparse.Namespace, controller: str = "expert-smooth") -> Any:
-    from sim.engine import NoiseParams
-    from sim.metrics import MetricParams
-    from sim.scenarios import RunSpec
-    from sim.vehicle import VehicleParams
-
-    vehicle = VehicleParams()
-    for opt, name in (
-        ("command_scale", "command_scale"),
-        ("speed_max", "speed_max_m_s"),
-        ("turn_rate_max", "turn_rate_max_rad_s"),
-    ):
-        if getattr(args, opt) is not None:
-            vehicle = replace(vehicle, **{name: getattr(args, opt)})
-    kw: dict[str, Any] = {}
-    if args.pid_gains is not None:
-        kw["pid_gains"] = args.pid_gains
-    return RunSpec(
-        scenario=args.scenario, controller=controller, seed=args.seed,
-        duration_s=args.duration, start=args.start, formation_offset_m=args.offset,
-        dt_s=args.dt, smoothing=args.smoothing, distance_band_m=args.distance_band,
-        angle_band_deg=args.angle_band, window_s=args.window, vehicle=vehicle,
-        noise=NoiseParams(pose_std_m=args.pose_noise, yaw_std_deg=args.yaw_noise,
-                          measurement_rate_hz=args.mocap_rate, latency_s=args.latency,
-                          floor_std=args.floor_noise),
-        metrics=MetricParams(tolerance_m=args.tolerance, steady_window_s=args.steady_window),
-        **kw,
-    )  # fmt: skip
+def _spec(args: argparse.Namespace, **fixed: Any) -> Any:
+    try:
+        return _run_options(args, **fixed).to_run_spec()
+    except ValueError as exc:  # a field this engine does not have yet
+        raise CliError(_describe_option_error({"msg": str(exc)})) from None
 
 
-def _load_inputs(args: argparse.Namespace) -> tuple[Any, Any]:
+def _read_file(path: str, max_bytes: int) -> bytes:
+    """A regular file's bytes, or CliError naming it: a FIFO, a device or a directory is
+    refused by its kind, a file over max_bytes by its size, before anything is read."""
+    from kb.document import FileRefused, read_regular_file
+
+    try:
+        return read_regular_file(path, max_bytes)
+    except FileRefused as exc:
+        raise CliError(f"{path}: {exc}") from None
+
+
+def _csv_error_line(text: str) -> int:
+    reader = csv.reader(io.StringIO(text))
+    try:
+        for _ in reader:
+            pass
+    except csv.Error:
+        pass
+    return reader.line_num
+
+
+def _load_target(scenario: str, seed: int) -> Any:
+    """A built-in scenario, or a recorded trajectory read here (a regular file within the
+    size limit) and parsed by sim.target."""
+    from sim.target import BUILTIN, ScenarioError, parse_trajectory_csv, resolve
+
+    try:
+        if scenario in BUILTIN or not (
+            scenario.lower().endswith(".csv") or os.path.lexists(scenario)
+        ):
+            return resolve(scenario, seed)
+        raw = _read_file(scenario, MAX_CSV_FILE_BYTES)
+        try:
+            text = raw.decode("utf-8-sig")
+        except UnicodeDecodeError:
+            raise CliError(f"{scenario}: not a CSV file (not UTF-8 text)") from None
+        # Old Mac line endings (CR alone) are line endings too.
+        text = text.replace("\r\n", "\n").replace("\r", "\n")
+        try:
+            return parse_trajectory_csv(text, scenario)
+        except csv.Error as exc:
+            raise CliError(f"{scenario}: line {_csv_error_line(text)}: {exc}") from None
+    except ScenarioError as exc:
+        raise CliError(str(exc)) from None
+
+
+def _load_inputs(args: argparse.Namespace, options: RunOptions) -> tuple[Any, Any]:
     """The rule table and the target, or a CliError naming the file and the problem."""
     import kb
-    from sim.target import ScenarioError, resolve
 
     try:
         doc = kb.load_document(args.kb) if args.kb else kb.default_document()
     except kb.KnowledgeBaseError as exc:
         raise CliError(str(exc)) from None
-    try:
-        target = resolve(args.scenario, args.seed)
-    except ScenarioError as exc:
-        raise CliError(str(exc)) from None
-    return doc.to_table(), target
+    return doc.to_table(), _load_target(options.scenario, options.seed)
 
 
 def _case(spec: Any, table: Any, target: Any) -> Any:
     from sim.scenarios import build_case
 
     try:
-        return build_case(spec, table, target)
+        case = build_case(spec, table, target)
     except ValueError as exc:
         raise CliError(str(exc)) from None
+    try:
+        check_periods(case.duration_s, case.dt_s)
+    except ValueError as exc:
+        where = "--duration" if spec.duration_s is not None else f"{spec.scenario} (its duration)"
+        raise CliError(f"{where}: {str(exc).removeprefix('duration_s: ')}") from None
+    return case
+
+
+def _finite(metrics: dict[str, Any], prefix: str = "") -> tuple[dict[str, Any], list[str]]:
+    """The metrics with every NaN or infinity as null, and the names of those."""
+    clean: dict[str, Any] = {}
+    bad: list[str] = []
+    for key, value in metrics.items():
+        if isinstance(value, dict):
+            clean[key], sub = _finite(value, f"{prefix}{key}.")
+            bad += sub
+        elif isinstance(value, float) and not math.isfinite(value):
+            clean[key] = None
+            bad.append(prefix + key)
+        else:
+            clean[key] = value
+    return clean, bad
+
+
+def _checked(metrics: dict[str, Any], label: str) -> tuple[dict[str, Any], str | None]:
+    """Metrics fit for JSON; when the run diverged, a `diverged` reason names what."""
+    clean, bad = _finite(metrics)
+    if not bad:
+        return clean, None
+    reason = f"{label} diverged: {', '.join(bad)} not finite"
+    return {**clean, "diverged": reason}, reason
+
+
+def _dumps(data: Any) -> str:
+    return json.dumps(data, indent=2, allow_nan=False)
+
+
+TRACE_CHUNK = 2000
+"""Control periods recorded and written at a time: a trace's memory does not grow with it."""
+
+
+def _write_trace(batch: Any, case: Any, path: str) -> None:
+    """Run the batch of one to its end, writing one row per control period as it goes:
+    the columns of sim.layout.REC_FIELDS, then rule_name (as sim.engine.Trace.write_csv)."""
+    from sim import layout
+
+    names = case.controller.table.rule_names
+    total = case.n_steps
+    try:
+        f = open(path, "w", newline="")  # noqa: SIM115  (closed below, errors reported)
+    except OSError as exc:
+        raise CliError(f"{path}: cannot write the trace: {exc.strerror}") from None
+    try:
+        with f:
+            writer = csv.writer(f)
+            writer.writerow([*layout.REC_FIELDS, "rule_name"])
+            while batch.step_index < total:
+                rec = batch.advance(min(TRACE_CHUNK, total - batch.step_index), record=True)
+                for row in rec[0]:
+                    writer.writerow([f"{v:.10g}" for v in row] + [names[int(row[layout.R_RULE])]])
+    except OSError as exc:
+        raise CliError(f"{path}: cannot write the trace: {exc.strerror}") from None
 
 
 METRIC_ROWS = (
@@ -380,65 +422,84 @@ def _table(columns: dict[str, dict[str, Any]]) -> str:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from sim.engine import simulate
+    from sim.engine import Batch
 
-    table, target = _load_inputs(args)
-    case = _case(_spec(args, args.controller), table, target)
-    result = simulate(case)
+    options = _run_options(args)
+    table, target = _load_inputs(args, options)
+    case = _case(_spec(args), table, target)
+    batch = Batch([case], parallel=False)
     if args.trace:
-        try:
-            result.trace.write_csv(args.trace)
-        except OSError as exc:
-            raise CliError(f"{args.trace}: cannot write the trace: {exc.strerror}") from None
-    metrics = result.metrics.to_dict()
+        _write_trace(batch, case, args.trace)
+    else:
+        batch.run()  # the metrics are kept online: memory does not grow with the duration
+    metrics, diverged = _checked(batch.metrics()[0].to_dict(), "the run")
     if args.json:
-        print(json.dumps(metrics, indent=2))
+        print(_dumps(metrics))
     else:
         print(
-            f"scenario {target.name}, controller {args.controller}, "
+            f"scenario {target.name}, controller {options.controller}, "
             f"{case.duration_s:g} s at {1 / case.dt_s:g} Hz"
         )
-        print(_table({args.controller: metrics}))
+        print(_table({options.controller: metrics}))
+    if diverged:
+        print(f"expertpid: {diverged}", file=sys.stderr)
+        return 1
     return 0
 
 
 def _compare(args: argparse.Namespace) -> int:
     from sim.engine import Batch
 
-    table, target = _load_inputs(args)
-    cases = [_case(_spec(args, name), table, target) for name in CONTROLLER_NAMES]
-    results = {n: m.to_dict() for n, m in zip(CONTROLLER_NAMES, Batch(cases).run(), strict=True)}
+    options = _run_options(args)
+    table, target = _load_inputs(args, options)
+    cases = [_case(_spec(args, controller=name), table, target) for name in CONTROLLER_NAMES]
+    results: dict[str, Any] = {}
+    problems = []
+    for name, m in zip(CONTROLLER_NAMES, Batch(cases).run(), strict=True):
+        results[name], diverged = _checked(m.to_dict(), name)
+        if diverged:
+            problems.append(diverged)
     if args.json:
-        print(json.dumps(results, indent=2))
+        print(_dumps(results))
     else:
-        print(f"scenario {target.name}, seed {args.seed}, {cases[0].duration_s:g} s")
+        print(f"scenario {target.name}, seed {options.seed}, {cases[0].duration_s:g} s")
         print(_table(results))
-    return 0
+    for problem in problems:
+        print(f"expertpid: {problem}", file=sys.stderr)
+    return 1 if problems else 0
 
 
-def _positive_list(text: str, what: str) -> list[float]:
+def _value_list(text: str, what: str, field: str) -> list[float]:
+    """A comma-separated list of values of a RunOptions field, each within its bounds."""
     try:
         values = [float(p) for p in text.split(",")]
     except ValueError:
         raise CliError(f"{what}: {text!r} is not a list of numbers") from None
-    if not values or not all(math.isfinite(v) and v > 0.0 for v in values):
-        raise CliError(f"{what}: values must be finite and > 0")
+    if not 1 <= len(values) <= MAX_SWEEP_VALUES:
+        raise CliError(f"{what}: 1 to {MAX_SWEEP_VALUES} values (got {len(values)})")
+    for v in values:
+        try:
+            RunOptions.model_validate({field: v})
+        except ValidationError as exc:
+            reason = _describe_option_error(exc.errors()[0]).partition(": ")[2]
+            raise CliError(f"{what}: {v:g} {reason}") from None
     return values
 
 
 def _sweep(args: argparse.Namespace) -> int:
     from app.sweep import format_sweep, run_sweep
 
-    table, target = _load_inputs(args)
-    scales = _positive_list(args.scales, "--scales")
-    speeds = _positive_list(args.speeds, "--speeds")
+    options = _run_options(args)
+    table, target = _load_inputs(args, options)
+    scales = _value_list(args.scales, "--scales", "command_scale")
+    speeds = _value_list(args.speeds, "--speeds", "speed_max_m_s")
     spec = _spec(args)
     _case(spec, table, target)  # report a bad option before the grid runs
     try:
         rows = run_sweep(spec, table, target, scales, speeds)
     except ValueError as exc:
         raise CliError(str(exc)) from None
-    print(json.dumps(rows, indent=2) if args.json else format_sweep(rows))
+    print(_dumps(rows) if args.json else format_sweep(rows))
     return 0
 
 
@@ -446,7 +507,7 @@ def _bench(args: argparse.Namespace) -> int:
     from app.bench import format_report, run_bench
 
     report = run_bench(args.scenarios, args.steps)
-    print(json.dumps(report, indent=2) if args.json else format_report(report))
+    print(_dumps(report) if args.json else format_report(report))
     return 0
 
 
@@ -456,7 +517,7 @@ def _serve(args: argparse.Namespace) -> int:
     return serve(host=args.host, port=args.port, db_url=args.db)
 
 
-LIST_OPTIONS = ("--start", "--offset", "--pid-gains")
+LIST_OPTIONS = tuple(flag_of(f) for f in LIST_FIELDS)
 
 
 def _join_negative_lists(argv: Sequence[str]) -> list[str]:

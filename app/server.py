@@ -6,10 +6,12 @@ import logging
 import sys
 
 import uvicorn
+from pydantic import ValidationError
+from sqlalchemy.exc import SQLAlchemyError
 
 from app.main import create_app
 from app.protocol import guarded_protocol
-from app.settings import Settings
+from app.settings import ENV_PREFIX, Settings
 from kb.store import KnowledgeBaseStore, StoreError, normalize_db_url
 
 FILES_IN_RESERVE = 64
@@ -44,7 +46,13 @@ def serve(host: str | None = None, port: int | None = None, db_url: str | None =
     overrides = {
         k: v for k, v in {"host": host, "port": port, "db_url": db_url}.items() if v is not None
     }
-    settings = Settings(**overrides)  # type: ignore[arg-type]
+    try:
+        settings = Settings(**overrides)  # type: ignore[arg-type]
+    except ValidationError as exc:
+        for err in exc.errors(include_url=False, include_input=False):
+            name = ENV_PREFIX + "_".join(str(p) for p in err["loc"]).upper()
+            print(f"expertpid: error: {name}: {err['msg']}", file=sys.stderr)
+        return 2
     try:
         normalize_db_url(settings.database_url())
     except StoreError as exc:
@@ -64,6 +72,12 @@ def serve(host: str | None = None, port: int | None = None, db_url: str | None =
     except StoreError as exc:
         print(f"expertpid: error: {exc}", file=sys.stderr)
         return 1
+    except SQLAlchemyError as exc:  # e.g. --db names a file that is not a SQLite database
+        first = str(getattr(exc, "orig", None) or exc).strip().splitlines()[0]
+        print(
+            f"expertpid: error: {settings.database_url()}: cannot use it: {first}", file=sys.stderr
+        )
+        return 2
     app = create_app(settings)
     config = uvicorn.Config(
         app,

@@ -8,6 +8,8 @@ columns over ascending heading error |e_a|: ``rules[row][col]``.
 from __future__ import annotations
 
 import json
+import os
+import stat
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -309,13 +311,63 @@ def validate_document(data: Any, source: str = "knowledge base") -> KnowledgeBas
         raise KnowledgeBaseError(source, describe_validation_error(exc)) from None
 
 
+class FileRefused(ValueError):
+    """A path that is not read: not a regular file, too large, or unreadable."""
+
+
+_KINDS = (
+    (stat.S_ISDIR, "a directory"),
+    (stat.S_ISFIFO, "a FIFO"),
+    (stat.S_ISCHR, "a character device"),
+    (stat.S_ISBLK, "a block device"),
+    (stat.S_ISSOCK, "a socket"),
+)
+
+
+def read_regular_file(path: str | Path, max_bytes: int) -> bytes:
+    """The bytes of a regular file of at most max_bytes. Anything else is refused by its
+    kind (a FIFO, /dev/zero, a directory) or its size, before a byte is read: opened without
+    blocking (a FIFO with no writer does not hang), checked with fstat, then read up to the
+    limit (a file that grows meanwhile is refused too)."""
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
+    except OSError as exc:
+        raise FileRefused(f"cannot read: {exc.strerror}") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            kind = next((name for test, name in _KINDS if test(st.st_mode)), "not a file")
+            raise FileRefused(f"not a regular file ({kind}); give the path of a file")
+        if st.st_size > max_bytes:
+            raise FileRefused(f"{st.st_size} bytes, more than the limit of {max_bytes} bytes")
+        chunks, size = [], 0
+        while size <= max_bytes:
+            chunk = os.read(fd, min(1 << 20, max_bytes + 1 - size))
+            if not chunk:
+                break
+            chunks.append(chunk)
+            size += len(chunk)
+        data = b"".join(chunks)
+    except OSError as exc:
+        raise FileRefused(f"cannot read: {exc.strerror}") from None
+    finally:
+        os.close(fd)
+    if len(data) > max_bytes:
+        raise FileRefused(f"more than the limit of {max_bytes} bytes")
+    return data
+
+
+MAX_FILE_BYTES = 4 << 20
+"""A knowledge-base file larger than this is refused unread (a full 17 x 17 table is ~100 KB)."""
+
+
 def load_document(path: str | Path) -> KnowledgeBaseDocument:
     """Read a knowledge-base JSON file (as the CLI's --kb and the export write it)."""
     p = Path(path)
     try:
-        raw = p.read_bytes()
-    except OSError as exc:
-        raise KnowledgeBaseError(str(p), [f"cannot read: {exc.strerror}"]) from None
+        raw = read_regular_file(p, MAX_FILE_BYTES)
+    except FileRefused as exc:
+        raise KnowledgeBaseError(str(p), [str(exc)]) from None
     raw = raw.removeprefix(b"\xef\xbb\xbf")  # a byte order mark is ignored (RFC 8259)
     if not raw.strip():
         raise KnowledgeBaseError(str(p), ["the file is empty"])

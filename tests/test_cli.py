@@ -3,6 +3,8 @@ one clear message with exit status 2 for every bad input."""
 
 import csv
 import json
+import math
+import os
 import subprocess
 import sys
 
@@ -110,6 +112,30 @@ BAD_ARGS = [
     (["run", "--pid-gains=1,0,0,1,0,-1"], "each gain must be in [0, 100]"),
     (["run", "--kb", "nothere.json"], "nothere.json: cannot read"),
     (["bench", "--scenarios", "0"], "must be >= 1"),
+    # values inside the types' range but beyond what a run may ask for
+    (["run", "--duration", "1e5", "--dt", "1e-4"], "--duration: 100000 s at a control period"),
+    (["run", "--mocap-rate", "1e-20"], "--mocap-rate: must be >= 0.1"),
+    (["run", "--mocap-rate", "1e9"], "--mocap-rate: must be <= 10000"),
+    (["run", "--pose-noise", "1e300"], "--pose-noise: must be <= 10"),
+    (["run", "--dt", "1e-9"], "--dt: must be >= 0.0001"),
+    (["run", "--seed", "-1"], "--seed: must be >= 0"),
+    (["run", "--seed", str(2**63)], "--seed: must be < 9.22337e+18"),
+    (["run", "--start", "1e300,0,0"], "--start (value 1): must be <= 10000"),
+    (["run", "--command-scale", "1e9"], "--command-scale: must be <= 1000"),
+    (["run", "--window", "0"], "--window: must be > 0"),
+    (["run", "--steady-window", "nan"], "--steady-window: must be a finite number"),
+    (["run", "--arrival-radius", "-1"], "--arrival-radius: must be >= 0"),
+    (["compare", "--floor-noise", "0.9"], "--floor-noise: must be <= 0.5"),
+    (["sweep", "--scales", "0,1"], "--scales: 0 must be > 0"),
+    (["sweep", "--speeds", ",".join(["1"] * 21)], "--speeds: 1 to 20 values"),
+    (["bench", "--steps", "1000000000000"], "--steps: '1000000000000' must be <= 5000000"),
+    (["bench", "--scenarios", "10000000"], "must be <= 100000"),
+    (["serve", "--port", "70000"], "--port: '70000' must be <= 65535"),
+    (["serve", "--port", "-1"], "--port: '-1' must be >= 0"),
+    # special files: refused by their kind, unread
+    (["run", "--kb", "/dev/zero"], "/dev/zero: not a regular file (a character device)"),
+    (["run", "--scenario", "/dev/urandom"], "/dev/urandom: not a regular file"),
+    (["compare", "--kb", "."], ".: not a regular file (a directory)"),
 ]
 
 
@@ -117,7 +143,7 @@ BAD_ARGS = [
 def test_bad_arguments_exit_2_with_one_message(args, message, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     proc = subprocess.run([sys.executable, "-m", "app.cli", *args], capture_output=True,
-                          text=True, timeout=120)  # fmt: skip
+                          text=True, timeout=60)  # fmt: skip
     assert proc.returncode == 2, proc.stderr
     assert message in proc.stderr
     assert "Traceback" not in proc.stderr
@@ -131,6 +157,7 @@ BAD_CSV = [
     ("t,x,y\n0,0,0\n1,NaN,0\n", ":3: column x: 'NaN' is not finite"),
     ("t,x,y\n0,0,0\n0,1,0\n", ":3: time 0 s is not after"),
     ("t,x,y\n0,0,0\n1,1e9,0\n", ":3: column x: 1e+09 m is beyond"),
+    ("t,x,y\n0,0,0\n1," + "1" * 140_000 + ",0\n", ": line 3: field larger than field limit"),
 ]
 
 
@@ -177,3 +204,113 @@ def test_bench_prints_its_figures(capsys):
     ):
         assert r[key] > 0, key
     assert r["scenarios"] == 64 and r["steps"] == 50
+
+
+def test_a_fifo_is_refused_by_its_kind_without_waiting_for_a_writer(tmp_path):
+    fifo = tmp_path / "pipe.csv"
+    os.mkfifo(fifo)
+    for flag in ("--kb", "--scenario"):
+        proc = subprocess.run([sys.executable, "-m", "app.cli", "run", flag, str(fifo)],
+                              capture_output=True, text=True, timeout=60)  # fmt: skip
+        assert proc.returncode == 2
+        assert f"{fifo}: not a regular file (a FIFO)" in proc.stderr
+
+
+def test_a_file_over_the_size_limit_is_refused_before_it_is_read(tmp_path, capsys):
+    from app.cli import MAX_CSV_FILE_BYTES
+    from kb.document import MAX_FILE_BYTES
+
+    for flag, name, limit in (("--kb", "kb.json", MAX_FILE_BYTES),
+                              ("--scenario", "flight.csv", MAX_CSV_FILE_BYTES)):  # fmt: skip
+        p = tmp_path / name
+        with p.open("wb") as f:  # sparse: costs no disk, and reading it would cost time
+            f.truncate(limit + 1)
+        code, out, err = cli(capsys, "run", flag, str(p))
+        assert code == 2 and out == ""
+        assert f"{p}: {limit + 1} bytes, more than the limit of {limit} bytes" in err
+
+
+def test_cr_only_line_endings_read_as_lines(tmp_path, capsys):
+    rows = ["t,x,y", "0,1,0", "2,1,1", "4,0,1"]
+    runs = []
+    for ending in ("\n", "\r\n", "\r"):
+        p = tmp_path / f"flight{len(runs)}.csv"
+        p.write_bytes(ending.join(rows).encode() + ending.encode())
+        code, out, err = cli(capsys, "run", "--scenario", str(p), "--json")
+        assert code == 0, err
+        runs.append(json.loads(out))
+    assert runs[0] == runs[1] == runs[2]
+    assert runs[0]["duration_s"] == pytest.approx(4.0)
+
+
+def test_serve_settings_and_databases_it_cannot_use_exit_2(tmp_path, capsys, monkeypatch):
+    from app.server import serve
+
+    monkeypatch.setenv("EXPERTPID_MAX_BODY_BYTES", "abc")
+    assert serve() == 2
+    assert "EXPERTPID_MAX_BODY_BYTES: Input should be a valid integer" in capsys.readouterr().err
+    monkeypatch.delenv("EXPERTPID_MAX_BODY_BYTES")
+    not_sqlite = tmp_path / "notes.db"
+    not_sqlite.write_text("these are my notes, not a database\n" * 100)
+    assert serve(db_url=f"sqlite:///{not_sqlite}") == 2
+    err = capsys.readouterr().err
+    assert "cannot use it: file is not a database" in err and "Traceback" not in err
+    assert not_sqlite.read_text().startswith("these are my notes")
+
+
+def test_json_output_is_json_and_a_run_that_diverges_says_so(capsys, monkeypatch):
+    import dataclasses
+
+    from sim.engine import Batch
+
+    real = Batch.metrics
+
+    def diverged(self):
+        return [dataclasses.replace(m, average_deviation_m=math.nan,
+                                    overshoot_m=math.inf) for m in real(self)]  # fmt: skip
+
+    monkeypatch.setattr(Batch, "metrics", diverged)
+    for command in ("run", "compare"):
+        code, out, err = cli(capsys, command, "--duration", "1", "--json")
+        assert code == 1
+        data = json.loads(out, parse_constant=lambda c: pytest.fail(f"{c} in JSON"))
+        first = data if command == "run" else data["pid"]
+        assert first["average_deviation_m"] is None and first["overshoot_m"] is None
+        assert "average_deviation_m, overshoot_m not finite" in first["diverged"]
+        assert "diverged" in err
+
+
+def test_the_trace_is_written_as_the_run_goes_exactly_as_the_engine_records_it(capsys, tmp_path):
+    from app.cli import TRACE_CHUNK
+    from sim.engine import simulate
+    from sim.scenarios import RunSpec, build_case
+
+    path = tmp_path / "trace.csv"
+    duration = (2 * TRACE_CHUNK + 17) * 0.02  # three chunks, the last a partial one
+    code, _, _ = cli(capsys, "run", "--scenario", "random", "--seed", "3", "--duration",
+                     repr(duration), "--trace", str(path))  # fmt: skip
+    assert code == 0
+    case = build_case(RunSpec(scenario="random", seed=3, duration_s=duration),
+                      kb.default_document().to_table())  # fmt: skip
+    expected = tmp_path / "expected.csv"
+    simulate(case).trace.write_csv(expected)
+    assert path.read_text() == expected.read_text()
+
+
+def peak_rss_mb(*args: str) -> float:
+    code = ("import resource, sys; from app.cli import main; sys.stdout = open('/dev/null', 'w');"
+            f"main({list(args)!r}); sys.stderr.write(str(resource.getrusage("
+            "resource.RUSAGE_SELF).ru_maxrss))")  # fmt: skip
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=300)  # fmt: skip
+    return int(proc.stderr.strip().splitlines()[-1]) / 1024
+
+
+@pytest.mark.slow
+def test_memory_of_a_run_does_not_grow_with_its_duration(tmp_path):
+    short = peak_rss_mb("run", "--duration", "20", "--json")
+    long = peak_rss_mb("run", "--duration", "20000", "--json")  # a million control periods
+    assert long - short < 30, (short, long)
+    traced = peak_rss_mb("run", "--duration", "4000", "--trace", str(tmp_path / "t.csv"))
+    assert traced - short < 30, (short, traced)
+    assert sum(1 for _ in (tmp_path / "t.csv").open()) == 200_001
