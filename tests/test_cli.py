@@ -86,15 +86,54 @@ def test_negative_start_pose_is_read_as_numbers(capsys):
     assert code == 0 and json.loads(out)["duration_s"] == pytest.approx(2.0)
 
 
-def test_custom_kb_start_pose_and_offset(capsys, tmp_path):
+def trace_rows(capsys, tmp_path, name, *args):
+    path = tmp_path / f"{name}.csv"
+    code, _, err = cli(capsys, "run", "--trace", str(path), *args)
+    assert code == 0, err
+    return list(csv.DictReader(path.open()))
+
+
+def test_the_start_pose_is_the_first_rows_pose(capsys, tmp_path):
+    rows = trace_rows(capsys, tmp_path, "start", "--scenario", "line", "--duration", "1",
+                      "--start", "1.5,-2,30")  # fmt: skip
+    first = rows[0]
+    assert float(first["t"]) == 0.0
+    assert (float(first["x"]), float(first["y"])) == (1.5, -2.0)
+    assert float(first["yaw"]) == pytest.approx(math.radians(30), abs=1e-9)
+    default = trace_rows(capsys, tmp_path, "default", "--scenario", "line", "--duration", "1")
+    assert (float(default[0]["x"]), float(default[0]["y"]), float(default[0]["yaw"])) == (0, 0, 0)
+
+
+def test_an_offset_shifts_the_reference_point_by_exactly_the_offset(capsys, tmp_path):
+    base = trace_rows(capsys, tmp_path, "base", "--scenario", "circle", "--duration", "2")
+    moved = trace_rows(capsys, tmp_path, "moved", "--scenario", "circle", "--duration", "2",
+                       "--offset", "0.5,-0.25")  # fmt: skip
+    assert len(base) == len(moved) == 100
+    for b, m in zip(base, moved, strict=True):  # the UAV flies the same; the UGV does not
+        assert float(m["target_x"]) - float(b["target_x"]) == pytest.approx(0.5, abs=1e-8)
+        assert float(m["target_y"]) - float(b["target_y"]) == pytest.approx(-0.25, abs=1e-8)
+    assert base[-1]["x"] != moved[-1]["x"]
+
+
+def test_a_knowledge_base_of_one_gain_set_drives_as_the_traditional_pid(capsys, tmp_path):
+    gains = (0.7, 0.05, 0.02, 0.3, 0.01, 0.04)
     doc = kb.default_document().model_dump(mode="json")
-    doc["rules"][0][0]["linear"]["kp"] = 0.0  # never drive when close and ahead
-    p = tmp_path / "kb.json"
+    for row in doc["rules"]:
+        for cell in row:
+            cell["angular"] = dict(zip(("kp", "ki", "kd"), gains[:3], strict=True))
+            cell["linear"] = dict(zip(("kp", "ki", "kd"), gains[3:], strict=True))
+    p = tmp_path / "uniform.json"
     p.write_text(json.dumps(doc))
-    _, out, _ = cli(capsys, "run", "--scenario", "line", "--kb", str(p), "--json",
-                    "--start", "0,0,90", "--offset", "-0.5,0")  # fmt: skip
-    _, base, _ = cli(capsys, "run", "--scenario", "line", "--json")
-    assert json.loads(out) != json.loads(base)
+    common = ("--scenario", "rear", "--duration", "6")
+    expert = trace_rows(capsys, tmp_path, "expert", *common, "--controller", "expert",
+                        "--kb", str(p))  # fmt: skip
+    pid = trace_rows(capsys, tmp_path, "pid", *common, "--controller", "pid",
+                     "--pid-gains", ",".join(map(str, gains)))  # fmt: skip
+    assert len(expert) == len(pid) == 300
+    assert len({r["rule"] for r in expert}) > 1  # the expert did switch rules...
+    for e, q in zip(expert, pid, strict=True):  # ...and nothing else differs
+        for column in ("x", "y", "yaw", "e_l", "e_a", "u_linear", "u_angular", "kp_a", "kd_l"):
+            assert e[column] == q[column], (e["t"], column)
 
 
 BAD_ARGS = [
@@ -190,20 +229,23 @@ def test_unwritable_trace_exits_2(tmp_path, capsys):
     assert code == 2 and "cannot write the trace" in err
 
 
-def test_bench_prints_its_figures(capsys):
+def test_bench_prints_figures_that_agree_with_each_other(capsys):
     code, out, _ = cli(capsys, "bench", "--scenarios", "64", "--steps", "50", "--json")
     assert code == 0
     r = json.loads(out)
-    for key in (
-        "robot_steps_per_s",
-        "single_robot_steps_per_s",
-        "reference_robot_steps_per_s",
-        "speedup_vs_reference",
-        "single_step_us",
-        "memory_ratio_10x_steps",
-    ):
-        assert r[key] > 0, key
-    assert r["scenarios"] == 64 and r["steps"] == 50
+    assert (r["scenarios"], r["steps"]) == (64, 50)
+    # a rate is the work done over the time it took
+    assert r["robot_steps_per_s"] * r["batch_seconds"] == pytest.approx(64 * 50, rel=1e-9)
+    assert r["single_robot_steps_per_s"] * r["single_step_us"] == pytest.approx(1e6, rel=1e-9)
+    reference = r["reference_robot_steps_per_s"]
+    assert r["speedup_vs_reference"] == pytest.approx(r["robot_steps_per_s"] / reference)
+    assert r["single_speedup_vs_reference"] == pytest.approx(
+        r["single_robot_steps_per_s"] / reference
+    )
+    (short, m_short), (long, m_long) = r["memory_peak_bytes"].items()
+    assert (short, long) == ("5_steps", "50_steps")
+    assert r["memory_ratio_10x_steps"] == pytest.approx(m_long / m_short)
+    assert 0 < reference < r["robot_steps_per_s"]  # compiled beats interpreted
 
 
 def test_a_fifo_is_refused_by_its_kind_without_waiting_for_a_writer(tmp_path):
