@@ -89,6 +89,15 @@ def serve(host: str | None = None, port: int | None = None, db_url: str | None =
         ),
     )
     server = uvicorn.Server(config)
-    server.run()
+    try:
+        server.run()
+    except SystemExit as exc:  # uvicorn exits when it cannot bind (its log says why)
+        if exc.code in (0, None):
+            raise
+        print(
+            f"expertpid: error: cannot listen on {settings.host}:{settings.port}",
+            file=sys.stderr,
+        )
+        return 2
     # uvicorn leaves started False when the lifespan (opening the database) failed.
     return 0 if server.started else 1

@@ -7,8 +7,9 @@ file in the working directory; ``expertpid serve`` flags override them.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 ENV_PREFIX = "EXPERTPID_"
@@ -62,7 +63,14 @@ class Settings(BaseSettings):
     db_busy_timeout_s: float = Field(
         10.0, gt=0, description="how long a write waits for another writer's lock (SQLite)"
     )
-    log_level: str = Field("info", description="uvicorn's log level")
+    log_level: Literal["critical", "error", "warning", "info", "debug", "trace"] = Field(
+        "info", description="uvicorn's log level"
+    )
+
+    @field_validator("log_level", mode="before")
+    @classmethod
+    def _lower_case(cls, v: object) -> object:
+        return v.lower() if isinstance(v, str) else v
 
     def database_url(self) -> str:
         if self.db_url:

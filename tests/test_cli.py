@@ -298,6 +298,18 @@ def test_serve_settings_and_databases_it_cannot_use_exit_2(tmp_path, capsys, mon
     err = capsys.readouterr().err
     assert "cannot use it: file is not a database" in err and "Traceback" not in err
     assert not_sqlite.read_text().startswith("these are my notes")
+    monkeypatch.setenv("EXPERTPID_LOG_LEVEL", "loud")
+    assert serve() == 2
+    assert "EXPERTPID_LOG_LEVEL: Input should be 'critical'" in capsys.readouterr().err
+    monkeypatch.delenv("EXPERTPID_LOG_LEVEL")
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        assert serve(port=port, db_url=f"sqlite:///{tmp_path / 'ok.db'}") == 2
+    assert f"cannot listen on 127.0.0.1:{port}" in capsys.readouterr().err
 
 
 def test_json_output_is_json_and_a_run_that_diverges_says_so(capsys, monkeypatch):
