@@ -15,9 +15,10 @@ and the version counter as a tombstone).
 
 from __future__ import annotations
 
-import functools
 import json
 import secrets
+import threading
+from collections import OrderedDict
 from collections.abc import Callable, Collection, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -238,16 +239,35 @@ def check_storable(doc: KnowledgeBaseDocument) -> None:
         raise KnowledgeBaseError("knowledge base", sorted(problems))
 
 
+_DECODED: OrderedDict[str, KnowledgeBaseDocument] = OrderedDict()
+_DECODED_MAX = 256
+_DECODED_LOCK = threading.Lock()
+
+
+def _remember(raw: str, doc: KnowledgeBaseDocument) -> None:
+    with _DECODED_LOCK:
+        _DECODED[raw] = doc
+        _DECODED.move_to_end(raw)
+        while len(_DECODED) > _DECODED_MAX:
+            _DECODED.popitem(last=False)
+
+
 def _encode(doc: KnowledgeBaseDocument) -> str:
     check_storable(doc)
-    return json.dumps(doc.model_dump(mode="json"), separators=(",", ":"), sort_keys=False)
+    raw = json.dumps(doc.model_dump(mode="json"), separators=(",", ":"), sort_keys=False)
+    _remember(raw, doc)  # the document written was validated: reading it back needs no check
+    return raw
 
 
-@functools.lru_cache(maxsize=256)
 def _decode(raw: str) -> KnowledgeBaseDocument:
-    """A stored document, validated when it is first read and then served from memory: a
-    stored version never changes, and a document is immutable."""
-    return validate_document(json.loads(raw), "stored knowledge base")
+    """A stored document, validated when this process first reads it (or wrote it) and then
+    served from memory: a stored version never changes, and a document is immutable."""
+    with _DECODED_LOCK:
+        doc = _DECODED.get(raw)
+    if doc is None:
+        doc = validate_document(json.loads(raw), "stored knowledge base")
+        _remember(raw, doc)
+    return doc
 
 
 _WRITE = "expertpid_write"

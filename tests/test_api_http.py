@@ -123,3 +123,32 @@ def test_one_encoding_rule_for_every_body_utf8_with_an_optional_bom(
     f.write_bytes(text.encode("utf-16"))
     with pytest.raises(kb.KnowledgeBaseError, match="UTF-16 or UTF-32"):
         kb.load_document(f)
+
+
+def test_a_document_is_validated_once_per_write_and_not_on_reads(
+    client: TestClient, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    calls: list[str] = []
+    real = kb.KnowledgeBaseDocument.model_validate.__func__  # type: ignore[attr-defined]
+
+    def counting(cls: Any, *args: Any, **kwargs: Any) -> Any:
+        calls.append(cls.__name__)
+        return real(cls, *args, **kwargs)
+
+    body = json.dumps(client.get("/api/kbs/default").json())
+    monkeypatch.setattr(kb.KnowledgeBaseDocument, "model_validate", classmethod(counting))
+    json_headers = {"content-type": "application/json", "If-Match": "*"}
+    requests = [
+        ("POST", "/api/kbs", body, 1),
+        ("PUT", "/api/kbs/default", body, 1),
+        ("POST", "/api/kbs/import", json.dumps(table1()), 1),
+        ("PATCH", "/api/kbs/default", '{"notes": "once"}', 1),
+        ("GET", "/api/kbs/default", None, 0),
+        ("GET", "/api/kbs/default/versions/1", None, 0),
+        ("GET", "/api/kbs/default/infer?e_l=1&e_a_deg=0", None, 0),
+    ]
+    for method, path, content, expected in requests:
+        calls.clear()
+        r = client.request(method, path, content=content, headers=json_headers)
+        assert r.status_code in (200, 201), (method, path, r.text)
+        assert len(calls) == expected, (method, path, calls)

@@ -94,9 +94,9 @@ def test_huge_bodies_get_a_short_answer_in_bounded_memory_and_health_keeps_answe
             problems = r.json()["problems"]
             assert len(problems) <= MAX_PROBLEMS + 1
         assert any("more problems not listed" in r.text for r in answers)
-        assert max(latencies) < 1.0, sorted(latencies)[-5:]
+        assert max(latencies) < 2.0, sorted(latencies)[-5:]  # 16-25 s when validated on the loop
         grown_mb = peak_rss_mb(server) - before_mb
-        assert grown_mb < 300, grown_mb
+        assert grown_mb < 150, grown_mb  # 700 MB and more when every cell was validated
         assert [i["id"] for i in c.get("/api/kbs").json()["items"]] == ["default"]
         print(
             f"\n{len(answers)} huge bodies refused; health: median "

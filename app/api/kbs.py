@@ -136,15 +136,16 @@ MERGE_PATCH_BODY: dict[str, Any] = {
 
 
 def _read(kb: StoredKnowledgeBase) -> KnowledgeBaseRead:
-    return KnowledgeBaseRead.model_validate(
-        {
-            **kb.document.model_dump(mode="json"),
-            "id": kb.id,
-            "version": kb.version,
-            "is_default": kb.is_default,
-            "created_at": kb.created_at,
-            "updated_at": kb.updated_at,
-        }
+    """The answer for a stored knowledge base. Its document was validated once, when it was
+    written or first read, so the answer is assembled, not validated again."""
+    doc = kb.document
+    return KnowledgeBaseRead.model_construct(
+        **{name: getattr(doc, name) for name in KnowledgeBaseDocument.model_fields},
+        id=kb.id,
+        version=kb.version,
+        is_default=kb.is_default,
+        created_at=kb.created_at,
+        updated_at=kb.updated_at,
     )
 
 
