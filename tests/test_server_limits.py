@@ -229,3 +229,16 @@ def test_when_every_connection_is_busy_a_new_one_gets_503(
     assert httpx.get(server.base_url + "/api/health").status_code == 200
     server.stop()
     assert "".join(server.log).count("all busy: refused a new one with 503") == 1
+
+
+def test_the_connection_bound_stays_below_the_open_file_limit(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import resource
+
+    from app.server import FILES_IN_RESERVE, connection_bound
+    from app.settings import Settings
+
+    monkeypatch.setattr(resource, "getrlimit", lambda _which: (1024, 4096))
+    assert connection_bound(Settings(max_connections=5000)) == 1024 - FILES_IN_RESERVE
+    assert connection_bound(Settings(max_connections=100)) == 100
