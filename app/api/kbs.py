@@ -5,11 +5,14 @@ from __future__ import annotations
 
 import json
 import math
-from typing import Annotated, Any
+import re
+from collections.abc import Callable
+from typing import Annotated, Any, TypeVar
 
 from anyio import to_thread
-from fastapi import APIRouter, Body, Depends, Path, Query, Request, Response
-from pydantic import ValidationError
+from fastapi import APIRouter, Path, Query, Request, Response
+from pydantic import BeforeValidator, ValidationError
+from starlette.convertors import StringConvertor, register_url_convertor
 
 from app.api.deps import Precondition, Store, quote_etag
 from app.errors import (
@@ -28,8 +31,8 @@ from app.schemas import (
     KnowledgeBaseList,
     KnowledgeBaseRead,
     KnowledgeBaseSummary,
-    KnowledgeBaseWrite,
     MatchedRule,
+    ReadOnlySent,
     Smoothing,
     VersionList,
     VersionRead,
@@ -41,15 +44,42 @@ from kb.document import (
     KnowledgeBaseError,
     describe_validation_error,
     dump_document,
+    impossible_shape,
 )
 from kb.store import DEFAULT_KB_ID, StoredKnowledgeBase, VersionInfo
 from sim.expert import infer, wrap_angle
+
+
+class KbIdSegment(StringConvertor):
+    """One path segment, but not `import`: /api/kbs/import is the import route, and no
+    knowledge base can have that id (ids are generated, or `default`), so a GET there is a
+    405 naming POST rather than a 404 for a knowledge base that cannot exist."""
+
+    regex = "(?!import(?:/|$))[^/]+"
+
+
+register_url_convertor("kb_id", KbIdSegment())
 
 router = APIRouter(prefix="/api/kbs", tags=["knowledge bases"], responses=COMMON_RESPONSES)
 
 ID_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
 MAX_VERSION = 2**31 - 1
 MAX_NESTING = 32  # a knowledge base nests 5 deep; deeper is not one
+T = TypeVar("T")
+MIN_DISTANCE_BAND_M = 1e-6
+"""Narrower smoothing bands are refused: their weight cubics (~1/width^3) overflow."""
+MIN_ANGLE_BAND_DEG = math.degrees(1e-6)
+
+
+def _band_parameter(message: str) -> str:
+    """Which query parameter a band-width error from inference is about."""
+    low = message.lower()
+    if "angle" in low and "distance" not in low:
+        return "angle_band_deg"
+    if "distance" in low and "angle" not in low:
+        return "distance_band_m"
+    return "distance_band_m, angle_band_deg"
+
 
 KbId = Annotated[
     str,
@@ -59,12 +89,21 @@ KbId = Annotated[
         examples=[DEFAULT_KB_ID],
     ),
 ]
-VersionNumber = Annotated[int, Path(ge=1, le=MAX_VERSION, description="version number, from 1")]
-DocumentBody = Annotated[
-    KnowledgeBaseWrite,
-    Body(description="a knowledge-base document (the CLI's --kb file, or what GET returns)"),
-]
 
+
+def _decimal_digits(value: Any) -> Any:
+    """A version in a URL is written in decimal digits: Python's int syntax (`1_0`, ` 1`,
+    `+1`, other scripts' digits) is not a URL's."""
+    if isinstance(value, str) and not re.fullmatch(r"[0-9]{1,10}", value):
+        raise ValueError("must be a whole number written in the digits 0-9")
+    return value
+
+
+VersionNumber = Annotated[
+    int,
+    BeforeValidator(_decimal_digits),
+    Path(ge=1, le=MAX_VERSION, description="version number, from 1"),
+]
 ETAG_HEADER = {"ETag": {"description": "the current version's ETag", "schema": {"type": "string"}}}
 LOCATION_HEADER = {
     "Location": {"description": "URL of the new knowledge base", "schema": {"type": "string"}}
@@ -76,6 +115,13 @@ JSON_DOCUMENT_BODY: dict[str, Any] = {
             "schema": {"$ref": "#/components/schemas/KnowledgeBaseDocument"},
             "example": table1_example(),
         }
+    },
+}
+WRITE_BODY: dict[str, Any] = {
+    "required": True,
+    "description": "a knowledge-base document (the CLI's --kb file, or what GET returns)",
+    "content": {
+        "application/json": {"schema": {"$ref": "#/components/schemas/KnowledgeBaseWrite"}}
     },
 }
 MERGE_PATCH_BODY: dict[str, Any] = {
@@ -90,15 +136,16 @@ MERGE_PATCH_BODY: dict[str, Any] = {
 
 
 def _read(kb: StoredKnowledgeBase) -> KnowledgeBaseRead:
-    return KnowledgeBaseRead.model_validate(
-        {
-            **kb.document.model_dump(mode="json"),
-            "id": kb.id,
-            "version": kb.version,
-            "is_default": kb.is_default,
-            "created_at": kb.created_at,
-            "updated_at": kb.updated_at,
-        }
+    """The answer for a stored knowledge base. Its document was validated once, when it was
+    written or first read, so the answer is assembled, not validated again."""
+    doc = kb.document
+    return KnowledgeBaseRead.model_construct(
+        **{name: getattr(doc, name) for name in KnowledgeBaseDocument.model_fields},
+        id=kb.id,
+        version=kb.version,
+        is_default=kb.is_default,
+        created_at=kb.created_at,
+        updated_at=kb.updated_at,
     )
 
 
@@ -134,24 +181,6 @@ def strict_document(data: Any, source: str) -> KnowledgeBaseDocument:
         raise KnowledgeBaseError(source, describe_validation_error(exc)) from None
 
 
-async def _strict_body(request: Request) -> KnowledgeBaseWrite | None:
-    """The POST/PUT body validated strictly. FastAPI's own (lax) validation of the body
-    parameter reports a body that is not JSON; this one catches what lax validation lets by."""
-    try:
-        data = await request.json()
-    except Exception:
-        return None
-    if not isinstance(data, dict):
-        return None
-    try:
-        return KnowledgeBaseWrite.model_validate(data, strict=True)
-    except ValidationError as exc:
-        raise KnowledgeBaseError("body", describe_validation_error(exc)) from None
-
-
-StrictBody = Annotated[KnowledgeBaseWrite | None, Depends(_strict_body)]
-
-
 def _check_read_only(data: dict[str, Any], kb_id: str | None) -> None:
     sent = data.get("id")
     if kb_id is not None and sent is not None and sent != kb_id:
@@ -160,17 +189,29 @@ def _check_read_only(data: dict[str, Any], kb_id: str | None) -> None:
         )
 
 
-def _parse_json_body(raw: bytes) -> Any:
-    """A JSON body for the endpoints that read it themselves (merge patch, import).
+UTF8_BOM = b"\xef\xbb\xbf"
+
+
+def _parse_json_body(
+    raw: bytes, *, empty: tuple[int, str] | None = None, merge: bool = False
+) -> Any:
+    """A JSON body, by one rule for every endpoint that takes one: UTF-8 (RFC 8259), a
+    leading byte order mark ignored; UTF-16 or UTF-32 is refused.
 
     NaN and infinities parse here and are rejected by the document's validation, which names
     the field they are in."""
+    raw = raw.removeprefix(UTF8_BOM)
+    if raw.startswith((b"\xff\xfe", b"\xfe\xff")) or b"\x00" in raw[:4]:
+        raise ApiError(400, ["(body): not UTF-8 text (UTF-16 or UTF-32; JSON is UTF-8)"])
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError:
         raise ApiError(400, ["(body): not UTF-8 text"]) from None
     if not text.strip():
-        raise ApiError(400, ["(body): empty; a JSON document is required"])
+        status, problem = empty or (400, "(body): empty; a JSON document is required")
+        raise ApiError(status, [problem])
+    if not merge and (too_big := impossible_shape(raw)):
+        raise ApiError(422, [too_big])
     try:
         data = json.loads(text)
     except json.JSONDecodeError as exc:
@@ -182,20 +223,57 @@ def _parse_json_body(raw: bytes) -> Any:
         raise ApiError(400, ["(body): nested too deeply to be a knowledge base"]) from None
     except ValueError as exc:  # e.g. an integer with too many digits
         raise ApiError(400, [f"(body): {exc}"]) from None
-    if _depth(data) > MAX_NESTING:
+    if merge and _object_depth(data) > MAX_NESTING:  # merge_patch recurses into objects
         raise ApiError(400, ["(body): nested too deeply to be a knowledge base"])
     return data
 
 
-def _depth(data: Any) -> int:
+def _is_json(request: Request) -> bool:
+    media = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    return media == "application/json" or (media.startswith("application/") and
+                                            media.endswith("+json"))  # fmt: skip
+
+
+def _document_from_body(raw: bytes, kb_id: str | None, source: str) -> KnowledgeBaseDocument:
+    """Parse and validate a POST or PUT body, once: the read-only fields GET adds are checked
+    (`id` must match the path) and dropped, the rest is the document, validated strictly."""
+    data = _parse_json_body(raw, empty=(422, "(body): a JSON document is required"))
+    if not isinstance(data, dict):
+        raise ApiError(422, ["(body): must be a JSON object"])
+    sent = {k: data[k] for k in READ_ONLY_FIELDS if k in data}
+    try:
+        ReadOnlySent.model_validate(sent)
+    except ValidationError as exc:
+        raise KnowledgeBaseError(source, describe_validation_error(exc)) from None
+    _check_read_only(data, kb_id)
+    return strict_document({k: v for k, v in data.items() if k not in READ_ONLY_FIELDS}, source)
+
+
+async def off_the_loop(request: Request, work: Callable[[], T]) -> T:
+    """Run CPU-bound work (parsing and validating a body) in a worker thread, a few at a time
+    (app.state.validation_limiter), so that the event loop keeps answering meanwhile."""
+    limiter = getattr(request.app.state, "validation_limiter", None)
+    return await to_thread.run_sync(work, limiter=limiter)
+
+
+async def document_body(
+    request: Request, kb_id: str | None = None, source: str = "body"
+) -> KnowledgeBaseDocument:
+    if not _is_json(request):
+        raise ApiError(422, ["(body): must be a JSON object (Content-Type: application/json)"])
+    raw = await request.body()
+    return await off_the_loop(request, lambda: _document_from_body(raw, kb_id, source))
+
+
+def _object_depth(data: Any) -> int:
+    """How deep objects nest in objects (what merge_patch recurses into); lists are not
+    walked, so that a large table costs nothing here."""
     deepest, stack = 0, [(data, 1)]
     while stack:
         node, d = stack.pop()
-        deepest = max(deepest, d)
         if isinstance(node, dict):
-            stack.extend((v, d + 1) for v in node.values())
-        elif isinstance(node, list):
-            stack.extend((v, d + 1) for v in node)
+            deepest = max(deepest, d)
+            stack.extend((v, d + 1) for v in node.values() if isinstance(v, dict))
     return deepest
 
 
@@ -234,14 +312,14 @@ def list_kbs(store: Store) -> KnowledgeBaseList:
     "",
     status_code=201,
     summary="Create a knowledge base from a document",
+    openapi_extra={"requestBody": WRITE_BODY},
     responses={201: {"headers": {**ETAG_HEADER, **LOCATION_HEADER}}, **BODY_RESPONSES},
 )
-def create_kb(
-    body: DocumentBody, strict: StrictBody, store: Store, request: Request, response: Response
-) -> KnowledgeBaseRead:
+async def create_kb(store: Store, request: Request, response: Response) -> KnowledgeBaseRead:
     """The body is a knowledge-base document; read-only fields (as GET returns them) are
     ignored, so GET's output can be posted to copy a knowledge base."""
-    kb = store.create((strict or body).document())
+    doc = await document_body(request)
+    kb = await to_thread.run_sync(lambda: store.create(doc))
     return _created(response, request, kb)
 
 
@@ -255,8 +333,8 @@ def create_kb(
 async def import_kb(store: Store, request: Request, response: Response) -> KnowledgeBaseRead:
     """The body is the file's bytes, exactly as `GET /api/kbs/{id}/export` wrote them or
     as the CLI's --kb reads them (any Content-Type). Creates a new knowledge base."""
-    data = _parse_json_body(await request.body())
-    doc = strict_document(data, "import")
+    raw = await request.body()
+    doc = await off_the_loop(request, lambda: strict_document(_parse_json_body(raw), "import"))
     kb = await to_thread.run_sync(lambda: store.create(doc, action="import"))
     return _created(response, request, kb)
 
@@ -288,7 +366,7 @@ def recreate_default(
 
 
 @router.get(
-    "/{kb_id}",
+    "/{kb_id:kb_id}",
     name="get_kb",
     summary="Read a knowledge base",
     responses={200: {"headers": ETAG_HEADER}, **NOT_FOUND},
@@ -299,8 +377,9 @@ def get_kb(kb_id: KbId, store: Store, response: Response) -> KnowledgeBaseRead:
 
 
 @router.put(
-    "/{kb_id}",
+    "/{kb_id:kb_id}",
     summary="Replace a knowledge base (needs If-Match)",
+    openapi_extra={"requestBody": WRITE_BODY},
     responses={
         200: {"headers": ETAG_HEADER},
         **NOT_FOUND,
@@ -308,22 +387,16 @@ def get_kb(kb_id: KbId, store: Store, response: Response) -> KnowledgeBaseRead:
         **BODY_RESPONSES,
     },
 )
-def replace_kb(
-    kb_id: KbId,
-    body: DocumentBody,
-    strict: StrictBody,
-    store: Store,
-    if_match: Precondition,
-    response: Response,
+async def replace_kb(
+    kb_id: KbId, store: Store, if_match: Precondition, request: Request, response: Response
 ) -> KnowledgeBaseRead:
-    body = strict or body
-    _check_read_only(body.model_dump(include={"id"}), kb_id)
-    kb = store.replace(kb_id, body.document(), if_match)
+    doc = await document_body(request, kb_id)
+    kb = await to_thread.run_sync(lambda: store.replace(kb_id, doc, if_match))
     return _with_etag(response, kb)
 
 
 @router.patch(
-    "/{kb_id}",
+    "/{kb_id:kb_id}",
     summary="Change part of a knowledge base with a JSON merge patch (needs If-Match)",
     openapi_extra={"requestBody": MERGE_PATCH_BODY},
     responses={
@@ -349,7 +422,8 @@ async def patch_kb(
                 f"application/json (got {media or 'none'!r})"
             ],
         )
-    patch = _parse_json_body(await request.body())
+    raw = await request.body()
+    patch = await off_the_loop(request, lambda: _parse_json_body(raw, merge=True))
     if not isinstance(patch, dict):
         raise ApiError(422, ["(body): a merge patch of a knowledge base must be a JSON object"])
     _check_read_only(patch, kb_id)
@@ -363,7 +437,7 @@ async def patch_kb(
 
 
 @router.delete(
-    "/{kb_id}",
+    "/{kb_id:kb_id}",
     status_code=204,
     summary="Delete a knowledge base (needs If-Match)",
     responses={**NOT_FOUND, **PRECONDITION_RESPONSES},
@@ -375,19 +449,21 @@ def delete_kb(kb_id: KbId, store: Store, if_match: Precondition) -> Response:
     return Response(status_code=204)
 
 
-@router.get("/{kb_id}/versions", summary="The version history, oldest first", responses=NOT_FOUND)
+@router.get(
+    "/{kb_id:kb_id}/versions", summary="The version history, oldest first", responses=NOT_FOUND
+)
 def list_versions(kb_id: KbId, store: Store) -> VersionList:
     return VersionList(items=[_version_summary(v) for v in store.versions(kb_id)])
 
 
-@router.get("/{kb_id}/versions/{n}", summary="Read version n", responses=NOT_FOUND)
+@router.get("/{kb_id:kb_id}/versions/{n}", summary="Read version n", responses=NOT_FOUND)
 def get_version(kb_id: KbId, n: VersionNumber, store: Store) -> VersionRead:
     v = store.version(kb_id, n)
     return VersionRead(**_version_summary(v).model_dump(), document=v.document)
 
 
 @router.post(
-    "/{kb_id}/versions/{n}/restore",
+    "/{kb_id:kb_id}/versions/{n}/restore",
     summary="Restore version n as a new version (needs If-Match)",
     responses={
         200: {"headers": ETAG_HEADER},
@@ -400,12 +476,14 @@ def restore_version(
     kb_id: KbId, n: VersionNumber, store: Store, if_match: Precondition, response: Response
 ) -> KnowledgeBaseRead:
     """Nothing is rewritten: version n's document becomes the newest version, with a new
-    ETag, and the history records where it came from (`restored_from`)."""
+    ETag, and the history records where it came from (`restored_from`). A deleted knowledge
+    base keeps its history and comes back so: then send no If-Match, or the ETag of the
+    deletion (from its history); `*` is 412, as nothing is current."""
     return _with_etag(response, store.restore(kb_id, n, if_match))
 
 
 @router.get(
-    "/{kb_id}/export",
+    "/{kb_id:kb_id}/export",
     summary="Export as a JSON file (the CLI's --kb format)",
     response_class=Response,
     responses={
@@ -430,7 +508,7 @@ def export_kb(kb_id: KbId, store: Store) -> Response:
 
 
 @router.get(
-    "/{kb_id}/infer", summary="The rule and gains in force at (e_l, e_a)", responses=NOT_FOUND
+    "/{kb_id:kb_id}/infer", summary="The rule and gains in force at (e_l, e_a)", responses=NOT_FOUND
 )
 def infer_gains(
     kb_id: KbId,
@@ -442,25 +520,51 @@ def infer_gains(
     ],
     distance_band_m: Annotated[
         float,
-        Query(ge=0.0, allow_inf_nan=False, description="smoothing band width on e_l, m"),
+        Query(
+            ge=0.0,
+            allow_inf_nan=False,
+            description="smoothing band width on e_l, m: 0 (none) or at least 1e-6",
+        ),
     ] = 0.0,
     angle_band_deg: Annotated[
         float,
-        Query(ge=0.0, allow_inf_nan=False, description="smoothing band width on |e_a|, deg"),
+        Query(
+            ge=0.0,
+            allow_inf_nan=False,
+            description="smoothing band width on |e_a|, deg: 0 (none) or at least 5.73e-5 "
+            "(1e-6 rad)",
+        ),
     ] = 0.0,
 ) -> InferenceResult:
     """e_a is wrapped to (-180, 180] as in the controller; the table reads |e_a|. With a
     band width > 0 the gains are the smoothed blend of SPEC §5 (error domain), and
     `smoothing` gives the matched rule's share and the weight cubics in force."""
+    for param, width, least, unit in (
+        ("distance_band_m", distance_band_m, MIN_DISTANCE_BAND_M, "m"),
+        ("angle_band_deg", angle_band_deg, MIN_ANGLE_BAND_DEG, "deg"),
+    ):
+        if 0.0 < width < least:
+            raise ApiError(
+                422,
+                [
+                    f"{param} (query parameter): a band narrower than {least:.3g} {unit} "
+                    "cannot be evaluated; use 0 for no smoothing"
+                ],
+            )
     kb = store.get(kb_id)
     table = kb.document.to_table()
     e_a_rad = math.radians(e_a_deg)
     try:
         result = infer(table, e_l, e_a_rad, distance_band_m, math.radians(angle_band_deg))
-    except ValueError as exc:
-        msg = str(exc)
-        param = "angle_band_deg" if msg.startswith("angle band") else "distance_band_m"
-        raise ApiError(422, [f"{param} (query parameter): {msg}"]) from None
+    except (ValueError, ArithmeticError) as exc:
+        raise ApiError(422, [f"{_band_parameter(str(exc))} (query parameter): {exc}"]) from None
+    numbers = [*result.gains.values(), result.share, *result.distance_cubic, *result.angle_cubic]
+    if not all(math.isfinite(v) for v in numbers):
+        raise ApiError(
+            422,
+            ["distance_band_m, angle_band_deg (query parameters): the blend is not finite "
+             "for these band widths"],
+        )  # fmt: skip
     gains = result.channel_gains()
     smoothing = None
     if distance_band_m > 0.0 or angle_band_deg > 0.0:
