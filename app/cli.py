@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import io
 import json
 import math
 import os
@@ -243,6 +242,11 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="S",
         help=f"control periods (default 3000, at most {MAX_PERIODS})",
     )
+    bench.add_argument(
+        "--cold-start",
+        action="store_true",
+        help="also time `expertpid run --scenario rear` with an empty numba cache (about 30 s)",
+    )
     bench.add_argument("--json", action="store_true")
     bench.set_defaults(handler=_bench)
     return parser
@@ -266,16 +270,6 @@ def _read_file(path: str, max_bytes: int) -> bytes:
         raise CliError(f"{path}: {exc}") from None
 
 
-def _csv_error_line(text: str) -> int:
-    reader = csv.reader(io.StringIO(text))
-    try:
-        for _ in reader:
-            pass
-    except csv.Error:
-        pass
-    return reader.line_num
-
-
 def _load_target(scenario: str, seed: int) -> Any:
     """A built-in scenario, or a recorded trajectory read here (a regular file within the
     size limit) and parsed by sim.target."""
@@ -291,12 +285,7 @@ def _load_target(scenario: str, seed: int) -> Any:
             text = raw.decode("utf-8-sig")
         except UnicodeDecodeError:
             raise CliError(f"{scenario}: not a CSV file (not UTF-8 text)") from None
-        # Old Mac line endings (CR alone) are line endings too.
-        text = text.replace("\r\n", "\n").replace("\r", "\n")
-        try:
-            return parse_trajectory_csv(text, scenario)
-        except csv.Error as exc:
-            raise CliError(f"{scenario}: line {_csv_error_line(text)}: {exc}") from None
+        return parse_trajectory_csv(text, scenario)  # (CR, LF or CRLF line endings)
     except ScenarioError as exc:
         raise CliError(str(exc)) from None
 
@@ -364,9 +353,9 @@ def _write_trace(batch: Any, case: Any, path: str) -> None:
     """Run the batch of one to its end, writing one row per control period as it goes:
     the columns of sim.layout.REC_FIELDS, then rule_name (as sim.engine.Trace.write_csv)."""
     from sim import layout
+    from sim.engine import write_rows
 
     names = case.controller.table.rule_names
-    total = case.n_steps
     try:
         f = open(path, "w", newline="")  # noqa: SIM115  (closed below, errors reported)
     except OSError as exc:
@@ -375,10 +364,8 @@ def _write_trace(batch: Any, case: Any, path: str) -> None:
         with f:
             writer = csv.writer(f)
             writer.writerow([*layout.REC_FIELDS, "rule_name"])
-            while batch.step_index < total:
-                rec = batch.advance(min(TRACE_CHUNK, total - batch.step_index), record=True)
-                for row in rec[0]:
-                    writer.writerow([f"{v:.10g}" for v in row] + [names[int(row[layout.R_RULE])]])
+            while not batch.done(0):  # each call stops at the case's end
+                write_rows(writer, batch.advance(TRACE_CHUNK, record=True)[0], names)
     except OSError as exc:
         raise CliError(f"{path}: cannot write the trace: {exc.strerror}") from None
 
@@ -390,6 +377,8 @@ METRIC_ROWS = (
     ("time cost", "time_cost_s", "s"),
     ("max control jump, linear", "max_control_jump.linear", ""),
     ("max control jump, angular", "max_control_jump.angular", ""),
+    ("max jump at a switch, linear", "max_switch_jump.linear", ""),
+    ("max jump at a switch, angular", "max_switch_jump.angular", ""),
     ("rule switches", "rule_switches", ""),
     ("peak deviation", "peak_deviation_m", "m"),
     ("final distance", "final_distance_m", "m"),
@@ -506,7 +495,7 @@ def _sweep(args: argparse.Namespace) -> int:
 def _bench(args: argparse.Namespace) -> int:
     from app.bench import format_report, run_bench
 
-    report = run_bench(args.scenarios, args.steps)
+    report = run_bench(args.scenarios, args.steps, cold_start=args.cold_start)
     print(_dumps(report) if args.json else format_report(report))
     return 0
 

@@ -194,8 +194,9 @@ class RunOptions(BaseModel):
         "metrics", "S", gt=0.0, le=MAX_DURATION_S,
     )  # fmt: skip
     arrival_radius_m: Number = _opt(
-        getattr(_SPEC, "arrival_radius_m", 0.0),
-        "distance to the reference point within which the UGV counts as arrived (0: off)",
+        _SPEC.arrival_radius_m,
+        "within this distance of the reference point the heading command holds still "
+        "(entered below it, left beyond twice it; 0: off, as in the paper)",
         "m",
         "controller",
         "M",
@@ -231,11 +232,6 @@ class RunOptions(BaseModel):
 
     def to_run_spec(self) -> RunSpec:
         """The simulation's spec of this run."""
-        kw: dict[str, Any] = {}
-        if any(f.name == "arrival_radius_m" for f in dataclasses.fields(RunSpec)):
-            kw["arrival_radius_m"] = self.arrival_radius_m
-        elif self.arrival_radius_m != 0.0:
-            raise ValueError("arrival_radius_m: this simulation engine has no arrival radius yet")
         return RunSpec(
             scenario=self.scenario, controller=self.controller, seed=self.seed,
             duration_s=self.duration_s, start=self.start, formation_offset_m=self.offset,
@@ -254,7 +250,7 @@ class RunOptions(BaseModel):
             metrics=dataclasses.replace(
                 _METRICS, tolerance_m=self.tolerance_m, steady_window_s=self.steady_window_s
             ),
-            **kw,
+            arrival_radius_m=self.arrival_radius_m,
         )  # fmt: skip
 
 

@@ -196,7 +196,10 @@ BAD_CSV = [
     ("t,x,y\n0,0,0\n1,NaN,0\n", ":3: column x: 'NaN' is not finite"),
     ("t,x,y\n0,0,0\n0,1,0\n", ":3: time 0 s is not after"),
     ("t,x,y\n0,0,0\n1,1e9,0\n", ":3: column x: 1e+09 m is beyond"),
-    ("t,x,y\n0,0,0\n1," + "1" * 140_000 + ",0\n", ": line 3: field larger than field limit"),
+    (
+        "t,x,y\n0,0,0\n1," + "1" * 140_000 + ",0\n",
+        ":3: not a CSV file (field larger than field limit",
+    ),
 ]
 
 
@@ -237,15 +240,15 @@ def test_bench_prints_figures_that_agree_with_each_other(capsys):
     # a rate is the work done over the time it took
     assert r["robot_steps_per_s"] * r["batch_seconds"] == pytest.approx(64 * 50, rel=1e-9)
     assert r["single_robot_steps_per_s"] * r["single_step_us"] == pytest.approx(1e6, rel=1e-9)
-    reference = r["reference_robot_steps_per_s"]
-    assert r["speedup_vs_reference"] == pytest.approx(r["robot_steps_per_s"] / reference)
-    assert r["single_speedup_vs_reference"] == pytest.approx(
-        r["single_robot_steps_per_s"] / reference
-    )
+    for ref in ("numpy", "interpreted"):
+        rate = r[f"{ref}_robot_steps_per_s"]
+        assert r[f"speedup_vs_{ref}"] == pytest.approx(r["robot_steps_per_s"] / rate)
+    assert r["live_tick_us"]["robots"] == 60 and r["live_tick_us"]["slots"] == 64
+    assert r["live_tick_us"]["p50"] <= r["live_tick_us"]["p99"]
     (short, m_short), (long, m_long) = r["memory_peak_bytes"].items()
     assert (short, long) == ("5_steps", "50_steps")
     assert r["memory_ratio_10x_steps"] == pytest.approx(m_long / m_short)
-    assert 0 < reference < r["robot_steps_per_s"]  # compiled beats interpreted
+    assert 0 < r["interpreted_robot_steps_per_s"] < r["robot_steps_per_s"]  # compiled wins
 
 
 def test_a_fifo_is_refused_by_its_kind_without_waiting_for_a_writer(tmp_path):
