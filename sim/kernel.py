@@ -68,9 +68,7 @@ W_MX, W_MY, W_MYAW, W_MTX, W_MTY = 6, 7, 8, 9, 10
 W_TX, W_TY, W_EL, W_EA, W_WRSET, W_WLSET = 11, 12, 13, 14, 15, 16
 W_FR, W_FL, W_LAG, W_MAXDW, W_HALFR, W_ROT, W_H, W_SUB, W_TODO = 17, 18, 19, 20, 21, 22, 23, 24, 25
 W_LIM_L, W_LIM_A, W_ALPHA_D, W_HALF_L, W_HALF_A, W_HEAD = 26, 27, 28, 29, 30, 31
-W_UL, W_UA, W_ULP, W_UAP, W_SW, W_HP, W_TOL, W_SSF, W_CLK, W_CROSS, W_ALONG = range(32, 43)
-W_M = 43  # the online metrics' accumulators, M_COUNT rows from here (sim.metrics.update)
-N_WORK = W_M + L.M_COUNT
+N_WORK = 32
 
 
 def _advance_range(
@@ -133,11 +131,6 @@ def _advance_range(
         work[W_HALF_L, j] = p[L.P_HALF_L] if error_smoothing else 0.0
         work[W_HALF_A, j] = p[L.P_HALF_A] if error_smoothing else 0.0
         work[W_HEAD, j] = p[L.P_HEAD_VMIN] * dt
-        work[W_TOL, j] = p[L.P_TOL]
-        work[W_SSF, j] = p[L.P_SS_FROM]
-        work[W_CLK, j] = clock[n]
-        for i in range(L.M_COUNT):
-            work[W_M + i, j] = st[L.M_FIRST + i]
         most = max(most, todo[n])
         if todo[n] > 0:
             most_sub = max(most_sub, substeps)
@@ -209,33 +202,6 @@ def _advance_range(
                      g, cub, kb_dthr, kb_dabove, kb_nd, kb_athr, kb_aabove, kb_na,
                      kb_gains)  # fmt: skip
 
-        # Online metrics, on the true pose against the reference point (sim.metrics): no
-        # branch that the compiler cannot turn into a choice, every robot at once.
-        for j in range(nb):
-            m = (work[W_M, j], work[W_M + 1, j], work[W_M + 2, j], work[W_M + 3, j],
-                 work[W_M + 4, j], work[W_M + 5, j], work[W_M + 6, j], work[W_M + 7, j],
-                 work[W_M + 8, j], work[W_M + 9, j], work[W_M + 10, j], work[W_M + 11, j],
-                 work[W_M + 12, j], work[W_M + 13, j], work[W_M + 14, j], work[W_M + 15, j],
-                 work[W_M + 16, j], work[W_M + 17, j], work[W_M + 18, j],
-                 work[W_M + 19, j])  # fmt: skip
-            m2, cross, along = metrics.update(
-                m, (work[W_CLK, j] + s) * dt, work[W_X, j], work[W_Y, j], work[W_TX, j],
-                work[W_TY, j], work[W_UL, j], work[W_UA, j], work[W_ULP, j], work[W_UAP, j],
-                work[W_SW, j] > 0.5, work[W_HP, j] > 0.5, work[W_TOL, j], work[W_SSF, j],
-                work[W_HEAD, j],
-            )  # fmt: skip
-            on = s < work[W_TODO, j]
-            for i in range(L.M_COUNT):
-                work[W_M + i, j] = m2[i] if on else m[i]
-            work[W_CROSS, j] = cross
-            work[W_ALONG, j] = along
-        if record:
-            for j in range(nb):
-                n = lo + j
-                if s < todo[n]:
-                    rec[n, s, L.R_CROSS] = work[W_CROSS, j]
-                    rec[n, s, L.R_ALONG] = work[W_ALONG, j]
-
         # The driver's wheel loop and the body, eq. (5): per substep the loop moves each
         # wheel's speed; the body moves along the exact arc of the twist of the mean wheel
         # speeds over the substep (second order in the substep; tests measure the order).
@@ -283,8 +249,6 @@ def _advance_range(
         st[L.S_MYAW] = work[W_MYAW, j]
         st[L.S_MTX] = work[W_MTX, j]
         st[L.S_MTY] = work[W_MTY, j]
-        for i in range(L.M_COUNT):
-            st[L.M_FIRST + i] = work[W_M + i, j]
 
 
 @njit(cache=True, inline="always")
@@ -387,13 +351,16 @@ def _control(s, n, j, st, p, q, k, dt, inv_dt, work, rec, record, g, cub, kb_dth
         st[L.S_PG_KP_A] = g[0]
         st[L.S_PG_KD_A] = g[2]
 
-    # For the online metrics, computed next for the whole chunk.
-    work[W_UL, j] = u_l
-    work[W_UA, j] = u_a
-    work[W_ULP, j] = st[L.S_UL_PREV]
-    work[W_UAP, j] = st[L.S_UA_PREV]
-    work[W_SW, j] = 1.0 if switched else 0.0
-    work[W_HP, j] = 1.0 if has_prev else 0.0
+    # Online metrics, on the true pose against the reference point (sim.metrics).
+    x = work[W_X, j]
+    y = work[W_Y, j]
+    tx = work[W_TX, j]
+    ty = work[W_TY, j]
+    m = metrics.load(st)
+    m, cross, along = metrics.update(m, t, x, y, tx, ty, u_l, u_a, st[L.S_UL_PREV],
+                                     st[L.S_UA_PREV], switched, has_prev, p[L.P_TOL],
+                                     p[L.P_SS_FROM], work[W_HEAD, j])  # fmt: skip
+    metrics.store(st, m)
 
     if record:
         if smooth == L.SMOOTH_ERROR:
@@ -405,11 +372,11 @@ def _control(s, n, j, st, p, q, k, dt, inv_dt, work, rec, record, g, cub, kb_dth
         wl = work[W_WL, j]
         r = rec[n, s]
         r[L.R_T] = t
-        r[L.R_X] = work[W_X, j]
-        r[L.R_Y] = work[W_Y, j]
+        r[L.R_X] = x
+        r[L.R_Y] = y
         r[L.R_YAW] = work[W_YAW, j]
-        r[L.R_TX] = work[W_TX, j]
-        r[L.R_TY] = work[W_TY, j]
+        r[L.R_TX] = tx
+        r[L.R_TY] = ty
         r[L.R_EL] = e_l
         r[L.R_EA] = e_a
         r[L.R_RULE] = rule
@@ -430,6 +397,8 @@ def _control(s, n, j, st, p, q, k, dt, inv_dt, work, rec, record, g, cub, kb_dth
         r[L.R_OMEGA] = work[W_ROT, j] * (wr - wl)
         r[L.R_WR] = wr
         r[L.R_WL] = wl
+        r[L.R_CROSS] = cross
+        r[L.R_ALONG] = along
         r[L.R_UL_RAW] = raw_l
         r[L.R_UA_RAW] = raw_a
 
