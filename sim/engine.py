@@ -601,6 +601,92 @@ def simulate(case: Case, n_steps: int | None = None) -> Result:
 # --- tuning: many gain tables at once -----------------------------------------------------
 
 
+class GainEvaluator:
+    """K rule tables of one shape over a fixed set of cases: the cases are validated and packed
+    once, then each call runs a generation of candidates (`__call__`) in one kernel call per
+    chunk of steps, without building a Python object per candidate.
+
+    Every case's rule table must have the gains' shape (rows, cols); their thresholds and
+    sides are kept unless a call gives each candidate its own. For the traditional PID
+    (rows = cols = 1) a candidate's one rule is its fixed gains.
+    """
+
+    def __init__(self, cases: Sequence[Case], parallel: bool | None = None,
+                 chunk_steps: int = 1000) -> None:  # fmt: skip
+        if not cases:
+            raise ValueError("a gain evaluator needs at least one case")
+        shape = cases[0].controller.table.shape
+        for c in cases:
+            if c.controller.table.shape != shape:
+                raise ValueError(f"every case's rule table must have one shape {shape}")
+            if c.n_steps is None:
+                raise ValueError("every case of a gain evaluator needs an end")
+        self.template = Batch(cases, parallel=False)  # validates; packs parameters, flights
+        self.base = cases[0].controller.table
+        self.shape = shape
+        self.n_cases = len(cases)
+        self.parallel = parallel
+        self.chunk_steps = chunk_steps
+
+    def __call__(
+        self,
+        gains: np.ndarray,
+        distance_thresholds_m: np.ndarray | None = None,
+        angle_thresholds_rad: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """gains [K, rows, cols, 6] (ordered as GAIN_NAMES); thresholds [K, rows - 1] /
+        [K, cols - 1] or None. Returns metrics [K, n_cases, len(METRIC_COLUMNS)] (None as
+        NaN)."""
+        gains = np.ascontiguousarray(gains, dtype=np.float64)
+        rows, cols = self.shape
+        if gains.ndim != 4 or gains.shape[1:] != (rows, cols, 6):
+            raise ValueError(f"gains must have shape [K, {rows}, {cols}, 6]")
+        k = gains.shape[0]
+        if k < 1:
+            raise ValueError("evaluate at least one candidate")
+        if not np.all(np.isfinite(gains)) or gains.min() < 0.0:
+            raise ValueError("every gain must be finite and >= 0")
+        base, template, n = self.base, self.template, self.n_cases
+        nd, na = rows - 1, cols - 1
+        width = max(1, nd, na)
+        dthr = np.zeros((k, width))
+        athr = np.zeros((k, width))
+        dabove = np.zeros((k, width), dtype=np.bool_)
+        aabove = np.zeros((k, width), dtype=np.bool_)
+        dthr[:, :nd] = base.distance_thresholds_m if distance_thresholds_m is None else (
+            distance_thresholds_m)  # fmt: skip
+        athr[:, :na] = base.angle_thresholds_rad if angle_thresholds_rad is None else (
+            angle_thresholds_rad)  # fmt: skip
+        dabove[:, :nd] = base.distance_above
+        aabove[:, :na] = base.angle_above
+        if nd and (np.any(np.diff(dthr[:, :nd], axis=1) <= 0.0) or np.any(dthr[:, :nd] <= 0.0)):
+            raise ValueError("distance thresholds must be positive and strictly increasing")
+        if na and (np.any(np.diff(athr[:, :na], axis=1) <= 0.0) or np.any(athr[:, :na] <= 0.0)
+                   or np.any(athr[:, :na] >= math.pi)):  # fmt: skip
+            raise ValueError("angle thresholds must be strictly increasing in (0, pi)")
+        fp = np.tile(template.fp, (k, 1))
+        ip = np.tile(template.ip, (k, 1))
+        ip[:, L.I_KB] = np.repeat(np.arange(k), n)
+        pid = ip[:, L.I_CTRL] == L.CTRL_PID
+        if pid.any():
+            fp[pid, L.P_GAIN0 : L.P_GAIN0 + 6] = gains[ip[pid, L.I_KB], 0, 0]
+        state = np.tile(template.state, (k, 1))
+        clock = np.zeros(k * n, dtype=np.int64)
+        end = np.tile(template.end, k)
+        world = World(state, fp, ip, clock, dthr, dabove, np.full(k, nd, np.int64), athr,
+                      aabove, np.full(k, na, np.int64), gains, template.tbl_t, template.tbl_x,
+                      template.tbl_y)  # fmt: skip
+        rec = np.empty((k * n, 0, L.N_REC))
+        while True:
+            left = end - clock
+            if int(left.max()) <= 0:
+                break
+            todo = np.minimum(left, self.chunk_steps)
+            kernel = _pick_kernel(self.parallel, k * n, int(todo.max()))
+            kernel(template.dt_s, todo, rec, *world)
+        return finalize_array(state, template.dt_s).reshape(k, n, len(METRIC_COLUMNS))
+
+
 def evaluate_gains(
     cases: Sequence[Case],
     gains: np.ndarray,
@@ -609,69 +695,9 @@ def evaluate_gains(
     parallel: bool | None = None,
     chunk_steps: int = 1000,
 ) -> np.ndarray:
-    """K rule tables of one shape over a set of cases, in one kernel call per chunk of steps.
-
-    gains [K, rows, cols, 6] (ordered as GAIN_NAMES) replace the gains of every case's rule
-    table, which must all have that shape (their thresholds and sides are kept, unless
-    distance_thresholds_m [K, rows - 1] / angle_thresholds_rad [K, cols - 1] give each
-    candidate its own). For the traditional PID (rows = cols = 1) the candidate's one rule is
-    its fixed gains. Returns metrics [K, len(cases), len(METRIC_COLUMNS)] (None as NaN); no
-    per-candidate Python object is built.
-    """
-    gains = np.ascontiguousarray(gains, dtype=np.float64)
-    if gains.ndim != 4 or gains.shape[3] != 6:
-        raise ValueError("gains must have shape [K, rows, cols, 6]")
-    k, rows, cols, _ = gains.shape
-    if not cases or k < 1:
-        raise ValueError("evaluate_gains needs at least one case and one candidate")
-    if not np.all(np.isfinite(gains)) or gains.min() < 0.0:
-        raise ValueError("every gain must be finite and >= 0")
-    base = cases[0].controller.table
-    for c in cases:
-        c.validate()
-        t = c.controller.table
-        if t.shape != (rows, cols):
-            raise ValueError(f"every case's rule table must have the gains' shape {(rows, cols)}")
-        if c.dt_s != cases[0].dt_s:
-            raise ValueError("all cases share one control period")
-    n = len(cases)
-    template = Batch(cases, parallel=False)  # packs parameters and trajectories once
-    nd, na = rows - 1, cols - 1
-    width = max(1, nd, na)
-    dthr = np.zeros((k, width))
-    athr = np.zeros((k, width))
-    dabove = np.zeros((k, width), dtype=np.bool_)
-    aabove = np.zeros((k, width), dtype=np.bool_)
-    dthr[:, :nd] = base.distance_thresholds_m if distance_thresholds_m is None else (
-        distance_thresholds_m)  # fmt: skip
-    athr[:, :na] = base.angle_thresholds_rad if angle_thresholds_rad is None else (
-        angle_thresholds_rad)  # fmt: skip
-    dabove[:, :nd] = base.distance_above
-    aabove[:, :na] = base.angle_above
-    if nd and np.any(np.diff(dthr[:, :nd], axis=1) <= 0.0) | np.any(dthr[:, :nd] <= 0.0):
-        raise ValueError("distance thresholds must be positive and strictly increasing")
-    if na and (np.any(np.diff(athr[:, :na], axis=1) <= 0.0) or np.any(athr[:, :na] <= 0.0)
-               or np.any(athr[:, :na] >= math.pi)):  # fmt: skip
-        raise ValueError("angle thresholds must be strictly increasing in (0, pi)")
-    fp = np.tile(template.fp, (k, 1))
-    ip = np.tile(template.ip, (k, 1))
-    ip[:, L.I_KB] = np.repeat(np.arange(k), n)
-    pid = ip[:, L.I_CTRL] == L.CTRL_PID
-    if pid.any():
-        fp[pid, L.P_GAIN0 : L.P_GAIN0 + 6] = gains[ip[pid, L.I_KB], 0, 0]
-    state = np.tile(template.state, (k, 1))
-    clock = np.zeros(k * n, dtype=np.int64)
-    end = np.tile(template.end, k)
-    world = World(state, fp, ip, clock, dthr, dabove, np.full(k, nd, np.int64), athr, aabove,
-                  np.full(k, na, np.int64), gains, template.tbl_t, template.tbl_x,
-                  template.tbl_y)  # fmt: skip
-    rec = np.empty((k * n, 0, L.N_REC))
-    while True:
-        left = end - clock
-        most = int(left.max())
-        if most <= 0:
-            break
-        todo = np.minimum(left, chunk_steps)
-        kernel = _pick_kernel(parallel, k * n, int(todo.max()))
-        kernel(template.dt_s, todo, rec, *world)
-    return finalize_array(state, template.dt_s).reshape(k, n, len(METRIC_COLUMNS))
+    """K rule tables of one shape over a set of cases, in one kernel call per chunk of steps:
+    `GainEvaluator(cases)(gains, ...)` (see there). Returns metrics
+    [K, len(cases), len(METRIC_COLUMNS)] (None as NaN)."""
+    return GainEvaluator(cases, parallel, chunk_steps)(
+        gains, distance_thresholds_m, angle_thresholds_rad
+    )

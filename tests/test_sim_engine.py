@@ -478,3 +478,14 @@ def test_bad_cases_and_pools_are_refused_with_a_message():
     with pytest.raises(ValueError, match="rule table"):
         RuleTable(np.array([3.0, 2.0]), np.zeros(2, bool), np.zeros(0), np.zeros(0, bool),
                   np.zeros((3, 1, 6)), ("a", "b", "c"))  # fmt: skip
+
+
+def test_a_gain_evaluator_packs_once_and_gives_every_generation_what_a_fresh_call_gives():
+    from sim.engine import GainEvaluator
+
+    cases = [rear_case(duration_s=3.0), Case(target.circle(), C.expert(TABLE), duration_s=2.0)]
+    rng = np.random.default_rng(1)
+    evaluate = GainEvaluator(cases)
+    for _ in range(3):
+        gains = TABLE.gains[None] * rng.uniform(0.5, 1.5, (4, 3, 3, 6))
+        assert np.array_equal(evaluate(gains), evaluate_gains(cases, gains), equal_nan=True)
