@@ -36,6 +36,34 @@ class Settings(BaseSettings):
     )
     log_level: str = Field("info", description="uvicorn's log level")
 
+    # --- live sessions (app/live) ----------------------------------------------------------
+    live_dt_s: float = Field(
+        0.02, ge=0.001, le=0.1, description="control period of the live loop [s] (50 Hz)"
+    )
+    max_sessions: int = Field(
+        64, ge=1, le=10_000, description="live sessions at once; beyond: 429 with Retry-After"
+    )
+    session_idle_s: float = Field(
+        600.0,
+        gt=0,
+        description="a session without requests and without watchers for this long is removed",
+    )
+    telemetry_hz: float = Field(
+        30.0, gt=0, le=200, description="telemetry frames per second to each client"
+    )
+    telemetry_stall_s: float = Field(
+        5.0, gt=0, description="a client that takes no frame for this long is disconnected"
+    )
+    max_clients_per_session: int = Field(
+        16, ge=1, le=1000, description="telemetry websockets per session"
+    )
+    log_minutes: float = Field(
+        5.0, gt=0, le=600, description="a session's run log keeps this many simulated minutes"
+    )
+    scene_view: bool = Field(
+        True, description="serve each session's viser 3D view (off in tests unless asked)"
+    )
+
     def database_url(self) -> str:
         if self.db_url:
             return self.db_url

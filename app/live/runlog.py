@@ -1,0 +1,221 @@
+"""A session's run log: the records since the last reset, bounded to the last N rows, and its
+two file forms: CSV in the CLI's trace columns (`expertpid run --trace`) and MCAP (JSON
+channels with JSON schemas, the provenance in the file's metadata) for Foxglove."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from mcap.writer import Writer
+
+from sim import layout as L
+from sim.engine import write_rows
+
+CHUNK_ROWS = 1024
+# Columns kept beside each record: which rule names were in force, and the UAV's position.
+X_NAMES = L.N_REC
+X_UAV_X = L.N_REC + 1
+X_UAV_Y = L.N_REC + 2
+X_UAV_Z = L.N_REC + 3
+N_LOG = L.N_REC + 4
+
+
+class RunLog:
+    """Rows of records (sim.layout.REC_FIELDS) plus the UAV's pose and the rule names in force,
+    in chunks; only the last max_rows are kept (memory: max_rows + one chunk)."""
+
+    def __init__(self, max_rows: int) -> None:
+        if max_rows < 1:
+            raise ValueError("a run log keeps at least one row")
+        self.max_rows = max_rows
+        self.names: list[tuple[str, ...]] = []
+        self.clear()
+
+    def clear(self) -> None:
+        self._chunks: list[np.ndarray] = []
+        self._fill = CHUNK_ROWS  # rows used in the last chunk (full: start a new one)
+        self._total = 0  # rows held in the chunks
+        self.dropped = 0  # rows dropped from the front since the last clear
+        self.names = self.names[-1:]
+
+    def names_index(self, names: tuple[str, ...]) -> int:
+        if not self.names or self.names[-1] != names:
+            self.names.append(names)
+        return len(self.names) - 1
+
+    def append(self, rec: np.ndarray, names: int, uav: np.ndarray) -> None:
+        """rec [n, N_REC] records; uav [n, 3] the UAV's x, y, z [m]."""
+        n = len(rec)
+        i = 0
+        while i < n:
+            if self._fill == CHUNK_ROWS:
+                self._chunks.append(np.empty((CHUNK_ROWS, N_LOG)))
+                self._fill = 0
+            chunk = self._chunks[-1]
+            take = min(n - i, CHUNK_ROWS - self._fill)
+            rows = chunk[self._fill : self._fill + take]
+            rows[:, : L.N_REC] = rec[i : i + take]
+            rows[:, X_NAMES] = names
+            rows[:, X_UAV_X : X_UAV_Z + 1] = uav[i : i + take]
+            self._fill += take
+            self._total += take
+            i += take
+        while self._total - CHUNK_ROWS >= self.max_rows:
+            self._chunks.pop(0)
+            self._total -= CHUNK_ROWS
+            self.dropped += CHUNK_ROWS
+
+    def __len__(self) -> int:
+        return min(self._total, self.max_rows)
+
+    def rows(self) -> np.ndarray:
+        """A copy of the rows kept, oldest first: [n, N_LOG]."""
+        if not self._chunks:
+            return np.empty((0, N_LOG))
+        out = np.concatenate(self._chunks)[: self._total]
+        return out[-self.max_rows :].copy()
+
+    def truncated(self) -> bool:
+        return self.dropped > 0 or self._total > self.max_rows
+
+
+def _name(names: Sequence[tuple[str, ...]], row: np.ndarray) -> str:
+    return names[int(row[X_NAMES])][int(row[L.R_RULE])]
+
+
+def write_csv(rows: np.ndarray, names: Sequence[tuple[str, ...]]) -> str:
+    """The CLI's trace CSV: header REC_FIELDS + rule_name, numbers as `expertpid run` writes."""
+    out = io.StringIO(newline="")
+    w = csv.writer(out)
+    w.writerow([*L.REC_FIELDS, "rule_name"])
+    if len(rows):
+        idx = rows[:, X_NAMES].astype(np.int64)
+        cuts = np.flatnonzero(idx[1:] != idx[:-1]) + 1
+        for seg in np.split(rows, cuts):
+            write_rows(w, seg[:, : L.N_REC], names[int(seg[0, X_NAMES])])
+    return out.getvalue()
+
+
+def _obj(*props: str) -> dict[str, Any]:
+    return {"type": "object", "properties": {p: {"type": "number"} for p in props}}
+
+
+def _xy(*props: str) -> dict[str, Any]:
+    return {"type": "object", "properties": {p: {"type": "number"} for p in props}}
+
+
+_RULE = {"type": "object", "properties": {"index": {"type": "integer"}, "name": {"type": "string"}}}
+CHANNELS: dict[str, tuple[str, dict[str, Any]]] = {
+    "/ugv/pose": ("expertpid.UgvPose", _obj("t", "x", "y", "yaw")),
+    "/uav/pose": ("expertpid.UavPose", _obj("t", "x", "y", "z")),
+    "/errors": (
+        "expertpid.Errors",
+        {
+            "type": "object",
+            "properties": {
+                **_obj("t", "e_l", "e_a", "cross_track", "along_track")["properties"],
+                "reference": _xy("x", "y"),
+            },
+        },
+    ),
+    "/gains": (
+        "expertpid.Gains",
+        {
+            "type": "object",
+            "properties": {
+                **_obj("t", "kp_a", "ki_a", "kd_a", "kp_l", "ki_l", "kd_l", "smooth_weight")[
+                    "properties"
+                ],
+                "rule": _RULE,
+                "cubic": {
+                    "type": "object",
+                    "properties": {
+                        "linear": {"type": "array", "items": {"type": "number"}},
+                        "angular": {"type": "array", "items": {"type": "number"}},
+                    },
+                },
+            },
+        },
+    ),
+    "/commands": (
+        "expertpid.Commands",
+        _obj("t", "u_linear", "u_angular", "u_linear_raw", "u_angular_raw", "v", "omega"),
+    ),
+    "/rule_switches": (
+        "expertpid.RuleSwitch",
+        {
+            "type": "object",
+            "properties": {
+                "t": {"type": "number"},
+                "from": _RULE,
+                "to": _RULE,
+                "jump": _xy("linear", "angular"),
+            },
+        },
+    ),
+}
+
+
+def write_mcap(
+    rows: np.ndarray, names: Sequence[tuple[str, ...]], metadata: dict[str, dict[str, str]]
+) -> bytes:
+    """The rows as an MCAP file: one message per row on each channel (log time = simulation
+    time), a message on /rule_switches at each switch; metadata records by name."""
+    buf = io.BytesIO()
+    w = Writer(buf)
+    w.start(profile="", library="expertpid-lab")
+    ids = {}
+    for topic, (schema_name, schema) in CHANNELS.items():
+        sid = w.register_schema(
+            name=schema_name, encoding="jsonschema", data=json.dumps(schema).encode()
+        )
+        ids[topic] = w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+    prev: np.ndarray | None = None
+    for row in rows:
+        t = float(row[L.R_T])
+        ns = round(t * 1e9)
+        r = row.tolist()
+        rule = {"index": int(r[L.R_RULE]), "name": _name(names, row)}
+        g = L.R_GAIN0
+        c = L.R_CUBIC0
+        messages = {
+            "/ugv/pose": {"t": t, "x": r[L.R_X], "y": r[L.R_Y], "yaw": r[L.R_YAW]},
+            "/uav/pose": {"t": t, "x": r[X_UAV_X], "y": r[X_UAV_Y], "z": r[X_UAV_Z]},
+            "/errors": {
+                "t": t, "e_l": r[L.R_EL], "e_a": r[L.R_EA], "cross_track": r[L.R_CROSS],
+                "along_track": r[L.R_ALONG], "reference": {"x": r[L.R_TX], "y": r[L.R_TY]},
+            },
+            "/gains": {
+                "t": t, "rule": rule, "kp_a": r[g], "ki_a": r[g + 1], "kd_a": r[g + 2],
+                "kp_l": r[g + 3], "ki_l": r[g + 4], "kd_l": r[g + 5],
+                "smooth_weight": r[L.R_SHARE],
+                "cubic": {"linear": r[c : c + 4], "angular": r[c + 4 : c + 8]},
+            },
+            "/commands": {
+                "t": t, "u_linear": r[L.R_UL], "u_angular": r[L.R_UA],
+                "u_linear_raw": r[L.R_UL_RAW], "u_angular_raw": r[L.R_UA_RAW],
+                "v": r[L.R_V], "omega": r[L.R_OMEGA],
+            },
+        }  # fmt: skip
+        if prev is not None and prev[L.R_RULE] != row[L.R_RULE]:
+            messages["/rule_switches"] = {
+                "t": t,
+                "from": {"index": int(prev[L.R_RULE]), "name": _name(names, prev)},
+                "to": rule,
+                "jump": {
+                    "linear": abs(r[L.R_UL] - float(prev[L.R_UL])),
+                    "angular": abs(r[L.R_UA] - float(prev[L.R_UA])),
+                },
+            }
+        for topic, msg in messages.items():
+            w.add_message(ids[topic], log_time=ns, publish_time=ns, data=json.dumps(msg).encode())
+        prev = row
+    for name, data in metadata.items():
+        w.add_metadata(name, data)
+    w.finish()
+    return buf.getvalue()
