@@ -3,14 +3,21 @@
 
 from __future__ import annotations
 
-from collections.abc import AsyncIterator
+import asyncio
+import math
+from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
+from typing import Any
 
+import numpy as np
 from anyio import to_thread
 from fastapi import FastAPI
 
-from app.api import health, kbs
+from app.api import health, kbs, sessions
 from app.errors import install_error_handlers
+from app.live.loop import TickLoop
+from app.live.sessions import SessionManager
+from app.live.telemetry import TelemetryHub
 from app.middleware import BodySizeLimit
 from app.settings import Settings
 from kb.store import KnowledgeBaseStore
@@ -24,6 +31,29 @@ Rejections are `{"detail": ..., "problems": ["field: reason", ...]}`.
 """
 
 
+def warm_up(dt_s: float) -> None:
+    """Load (or compile) the kernel before the first tick, so that tick is not late."""
+    from dataclasses import replace
+
+    import kb
+    from sim.engine import Pool
+    from sim.scenarios import RunSpec, build_case
+
+    case = build_case(RunSpec(dt_s=dt_s), kb.default_document().to_table())
+    pool = Pool(2, dt_s)
+    pool.add(replace(case, duration_s=math.inf))
+    pool.advance(np.array([1, 0]), record=True)
+
+
+def scene_view_factory() -> Callable[[str, Callable[[str, dict[str, Any]], None]], Any] | None:
+    """SceneView (app.live.view) when the 3D view is installed, else None."""
+    try:
+        from app.live.view import SceneView  # type: ignore[import-not-found,unused-ignore]
+    except ImportError:
+        return None
+    return SceneView  # type: ignore[no-any-return,unused-ignore]
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or Settings()
 
@@ -35,7 +65,31 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         try:
             await to_thread.run_sync(store.migrate)
             app.state.store = store
-            yield
+            await to_thread.run_sync(warm_up, settings.live_dt_s)
+            manager = SessionManager(
+                settings.live_dt_s,
+                max_sessions=settings.max_sessions,
+                idle_s=settings.session_idle_s,
+                telemetry_hz=settings.telemetry_hz,
+                log_minutes=settings.log_minutes,
+                make_view=scene_view_factory() if settings.scene_view else None,
+            )
+
+            def on_watchers(session_id: str, n: int) -> None:
+                s = manager.sessions.get(session_id)
+                if s is not None:
+                    s.watchers = n
+
+            hub = TelemetryHub(asyncio.get_running_loop(), settings.telemetry_stall_s, on_watchers)
+            manager.publish = hub.publish
+            loop = TickLoop(settings.live_dt_s, manager.tick)
+            app.state.live, app.state.hub, app.state.loop = manager, hub, loop
+            loop.start()
+            try:
+                yield
+            finally:
+                loop.stop()
+                manager.close_all()
         finally:
             store.close()
 
@@ -50,5 +104,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     install_error_handlers(app)
     app.include_router(health.router)
     app.include_router(kbs.router)
+    app.include_router(sessions.router)
+    app.include_router(sessions.stats_router)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
     return app

@@ -1,6 +1,18 @@
-"""Shared by the live side's tests: a fake clock for the loop."""
+"""Shared by the live side's tests: a fake clock for the loop, a real server in a thread."""
 
 from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import httpx
+import uvicorn
+
+from app.live.sessions import SessionManager
+from app.main import create_app
+from app.settings import Settings
 
 
 class FakeClock:
@@ -19,3 +31,42 @@ class FakeClock:
 
     def advance(self, seconds: float) -> None:
         self.now_s += seconds
+
+
+class LiveServer:
+    """The app under a real uvicorn server on a free port, in a thread of the test process
+    (so a test can reach the session manager too)."""
+
+    def __init__(self, tmp_path: Path, **settings: Any) -> None:
+        base = {"db_url": f"sqlite:///{tmp_path / 'live.db'}", "scene_view": False}
+        self.settings = Settings(**{**base, **settings})
+        self.app = create_app(self.settings)
+        config = uvicorn.Config(
+            self.app, host="127.0.0.1", port=0, log_level="warning", ws="websockets-sansio"
+        )
+        self.server = uvicorn.Server(config)
+        self.thread = threading.Thread(target=self.server.run, daemon=True)
+
+    def __enter__(self) -> LiveServer:
+        self.thread.start()
+        deadline = time.monotonic() + 60
+        while not self.server.started:
+            if not self.thread.is_alive() or time.monotonic() > deadline:
+                raise RuntimeError("the server did not start")
+            time.sleep(0.01)
+        port = self.server.servers[0].sockets[0].getsockname()[1]
+        self.base_url = f"http://127.0.0.1:{port}"
+        self.ws_url = f"ws://127.0.0.1:{port}"
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.server.should_exit = True
+        self.thread.join(30)
+
+    @property
+    def manager(self) -> SessionManager:
+        manager: SessionManager = self.app.state.live
+        return manager
+
+    def client(self) -> httpx.Client:
+        return httpx.Client(base_url=self.base_url, timeout=30)

@@ -255,6 +255,21 @@ def test_the_openapi_schema_lists_the_whole_api_with_examples(client: TestClient
         ("POST", "/api/kbs/{kb_id}/versions/{n}/restore"),
         ("GET", "/api/kbs/{kb_id}/export"),
         ("GET", "/api/kbs/{kb_id}/infer"),
+        ("POST", "/api/sessions"),
+        ("GET", "/api/sessions"),
+        ("GET", "/api/sessions/{session_id}"),
+        ("PATCH", "/api/sessions/{session_id}"),
+        ("DELETE", "/api/sessions/{session_id}"),
+        ("POST", "/api/sessions/{session_id}/start"),
+        ("POST", "/api/sessions/{session_id}/pause"),
+        ("POST", "/api/sessions/{session_id}/reset"),
+        ("PUT", "/api/sessions/{session_id}/kb"),
+        ("PUT", "/api/sessions/{session_id}/scenario"),
+        ("PUT", "/api/sessions/{session_id}/uav"),
+        ("DELETE", "/api/sessions/{session_id}/uav"),
+        ("GET", "/api/sessions/{session_id}/log.csv"),
+        ("GET", "/api/sessions/{session_id}/log.mcap"),
+        ("GET", "/api/live/stats"),
     }
     put = spec["paths"]["/api/kbs/{kb_id}"]["put"]
     assert {"412", "428", "422", "404"} <= set(put["responses"])

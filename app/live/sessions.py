@@ -41,6 +41,22 @@ MIN_RTF, MAX_RTF = 0.1, 10.0
 EXPIRE_CHECK_S = 1.0
 
 
+ENGINE_NAMES = (
+    ("latency", "latency_s"), ("pose noise", "pose_noise_m"), ("pose_std", "pose_noise_m"),
+    ("yaw", "yaw_noise_deg"), ("floor", "floor_noise"), ("measurement_rate", "mocap_rate_hz"),
+    ("window", "window_s"), ("distance band", "distance_band_m"), ("angle band", "angle_band_deg"),
+    ("band", "distance_band_m"), ("arrival", "arrival_radius_m"), ("start", "start"),
+    ("offset", "offset"), ("duration", "duration_s"), ("gain", "pid_gains"),
+    ("tolerance", "tolerance_m"), ("steady", "steady_window_s"), ("seed", "seed"),
+)  # fmt: skip
+"""The option a message of the engine's validation is about (by a word in it)."""
+
+
+def _option_named_in(message: str) -> str:
+    low = message.lower()
+    return next((opt for word, opt in ENGINE_NAMES if word in low), "(settings)")
+
+
 class UnknownSession(KeyError):
     """No session has this id (404)."""
 
@@ -172,7 +188,8 @@ def build_frame(
     }
 
 
-def _dumps(obj: dict[str, Any]) -> str:
+def frame_text(obj: dict[str, Any]) -> str:
+    """A frame or an event as the websocket sends it (compact JSON)."""
     return json.dumps(obj, separators=(",", ":"))
 
 
@@ -245,7 +262,7 @@ class SessionManager:
         try:
             case = build_case(opts.to_run_spec(), kb.table, target)
         except (ValueError, ScenarioError) as exc:
-            raise BadSetting([f"(settings): {exc}"]) from None
+            raise BadSetting([f"{_option_named_in(str(exc))}: {exc}"]) from None
         if opts.duration_s is None:
             case = replace(case, duration_s=math.inf)
         return case
@@ -302,7 +319,7 @@ class SessionManager:
     def _event(self, s: Session, kind: str, **details: Any) -> None:
         t = s.last_row[L.R_T] if s.last_row is not None else self.pool.time_s(s.slot)
         ev = {"type": "event", "session": s.id, "t": float(t), "kind": kind, **details}
-        self._outbox.append((s.id, _dumps(_finite(ev))))
+        self._outbox.append((s.id, frame_text(_finite(ev))))
 
     def start(self, session_id: str) -> Session:
         with self.lock:
@@ -588,7 +605,7 @@ class SessionManager:
         s.dirty = False
         frame = self._frame(s)
         if s.watchers > 0:
-            self._outbox.append((s.id, _dumps(frame)))
+            self._outbox.append((s.id, frame_text(frame)))
         if to_view:
             try:
                 view.update(frame)
@@ -618,7 +635,7 @@ class SessionManager:
             r = full[:, L.R_RULE]
             for i in np.flatnonzero(r[1:] != r[:-1]) + 1:
                 a, b = int(r[i - 1]), int(r[i])
-                self._outbox.append((s.id, _dumps({
+                self._outbox.append((s.id, frame_text({
                         "type": "event", "session": s.id, "t": float(full[i, L.R_T]),
                         "kind": "rule_switch",
                         "from": {"index": a, "name": names[a] if a < len(names) else ""},
