@@ -38,7 +38,16 @@ def serve(host: str | None = None, port: int | None = None, db_url: str | None =
         return 1
     app = create_app(settings)
     config = uvicorn.Config(
-        app, host=settings.host, port=settings.port, log_level=settings.log_level.lower()
+        app,
+        host=settings.host,
+        port=settings.port,
+        log_level=settings.log_level.lower(),
+        # Telemetry clients send nothing that matters: small messages only. A client that
+        # stops answering pings is closed by uvicorn (one that stops reading, by the hub).
+        ws="websockets-sansio",
+        ws_max_size=65536,
+        ws_ping_interval=20.0,
+        ws_ping_timeout=20.0,
     )
     server = uvicorn.Server(config)
     server.run()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import socket
 import threading
 import time
 from pathlib import Path
@@ -37,7 +38,9 @@ class LiveServer:
     """The app under a real uvicorn server on a free port, in a thread of the test process
     (so a test can reach the session manager too)."""
 
-    def __init__(self, tmp_path: Path, **settings: Any) -> None:
+    def __init__(self, tmp_path: Path, send_buffer: int | None = None, **settings: Any) -> None:
+        """send_buffer: the server sockets' SO_SNDBUF [bytes] (small: a client that does not
+        read blocks the server's writes soon, instead of after megabytes of kernel buffer)."""
         base = {"db_url": f"sqlite:///{tmp_path / 'live.db'}", "scene_view": False}
         self.settings = Settings(**{**base, **settings})
         self.app = create_app(self.settings)
@@ -45,7 +48,12 @@ class LiveServer:
             self.app, host="127.0.0.1", port=0, log_level="warning", ws="websockets-sansio"
         )
         self.server = uvicorn.Server(config)
-        self.thread = threading.Thread(target=self.server.run, daemon=True)
+        sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        if send_buffer is not None:  # accepted connections inherit it from the listener
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, send_buffer)
+        sock.bind(("127.0.0.1", 0))
+        self.thread = threading.Thread(target=lambda: self.server.run(sockets=[sock]), daemon=True)
 
     def __enter__(self) -> LiveServer:
         self.thread.start()
