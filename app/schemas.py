@@ -9,6 +9,9 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from kb.document import KnowledgeBaseDocument, default_document
 
+FINITE = ConfigDict(allow_inf_nan=False)
+"""For answers whose schema says number: a NaN or an infinity is refused, never sent as null."""
+
 READ_ONLY_FIELDS = ("id", "version", "is_default", "created_at", "updated_at")
 """Fields GET adds to the document; PUT accepts them back (the id must match the path)."""
 
@@ -17,12 +20,11 @@ def table1_example() -> dict[str, Any]:
     return default_document().model_dump(mode="json")
 
 
-class KnowledgeBaseWrite(KnowledgeBaseDocument):
-    """The body of POST and PUT: a knowledge-base document. The read-only fields that GET
-    adds may be sent back unchanged: `id` must then match the path, the others are ignored
-    (the precondition of a write is its If-Match header, not `version`)."""
+class ReadOnlySent(BaseModel):
+    """The read-only fields that GET adds and a write may send back: typed as GET gives
+    them; `id` must then match the path, the others are ignored."""
 
-    model_config = ConfigDict(json_schema_extra={"examples": [table1_example()]})
+    model_config = ConfigDict(strict=True)
 
     id: str | None = Field(None, description="read-only; must match the path if sent")
     version: int | None = Field(None, description="read-only; ignored")
@@ -30,8 +32,14 @@ class KnowledgeBaseWrite(KnowledgeBaseDocument):
     created_at: str | None = Field(None, description="read-only; ignored")
     updated_at: str | None = Field(None, description="read-only; ignored")
 
-    def document(self) -> KnowledgeBaseDocument:
-        return KnowledgeBaseDocument.model_validate(self.model_dump(exclude=set(READ_ONLY_FIELDS)))
+
+class KnowledgeBaseWrite(KnowledgeBaseDocument, ReadOnlySent):
+    """The body of POST and PUT: a knowledge-base document. The read-only fields that GET
+    adds may be sent back unchanged: `id` must then match the path, the others are ignored
+    (the precondition of a write is its If-Match header, not `version`). The routes validate
+    a body once, as a ReadOnlySent and a KnowledgeBaseDocument; this model is its schema."""
+
+    model_config = ConfigDict(json_schema_extra={"examples": [table1_example()]})
 
 
 class KnowledgeBaseRead(KnowledgeBaseDocument):
@@ -86,6 +94,8 @@ class Health(BaseModel):
 
 
 class ChannelGains(BaseModel):
+    model_config = FINITE
+
     kp: float
     ki: float
     kd: float
@@ -101,6 +111,8 @@ class MatchedRule(BaseModel):
 class Cubic(BaseModel):
     """w(x) = a x^3 + b x^2 + c x + d: the weight of the upper side across the band."""
 
+    model_config = FINITE
+
     a: float
     b: float
     c: float
@@ -108,6 +120,8 @@ class Cubic(BaseModel):
 
 
 class Smoothing(BaseModel):
+    model_config = FINITE
+
     distance_band_m: float
     angle_band_deg: float
     share: float = Field(
@@ -122,6 +136,8 @@ class Smoothing(BaseModel):
 
 
 class InferenceResult(BaseModel):
+    model_config = FINITE
+
     kb_id: str
     version: int
     e_l: float = Field(description="distance error, metres")

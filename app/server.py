@@ -2,13 +2,43 @@
 
 from __future__ import annotations
 
+import logging
 import sys
 
 import uvicorn
+from pydantic import ValidationError
+from sqlalchemy.exc import SQLAlchemyError
 
 from app.main import create_app
-from app.settings import Settings
+from app.protocol import guarded_protocol
+from app.settings import ENV_PREFIX, Settings
 from kb.store import KnowledgeBaseStore, StoreError, normalize_db_url
+
+FILES_IN_RESERVE = 64
+"""Open files kept for the database, the log and the listening socket."""
+
+
+def connection_bound(settings: Settings) -> int:
+    """EXPERTPID_MAX_CONNECTIONS, capped below the soft limit of open files (RLIMIT_NOFILE)
+    so that accept() never fails with "Too many open files"."""
+    try:
+        import resource
+
+        soft, _hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    except (ImportError, OSError):
+        return settings.max_connections
+    if soft == resource.RLIM_INFINITY:
+        return settings.max_connections
+    cap = max(1, soft - FILES_IN_RESERVE)
+    if settings.max_connections > cap:
+        logging.getLogger("uvicorn.error").warning(
+            "EXPERTPID_MAX_CONNECTIONS=%d is above what %d open files allow: %d connections",
+            settings.max_connections,
+            soft,
+            cap,
+        )
+        return cap
+    return settings.max_connections
 
 
 def serve(host: str | None = None, port: int | None = None, db_url: str | None = None) -> int:
@@ -16,7 +46,13 @@ def serve(host: str | None = None, port: int | None = None, db_url: str | None =
     overrides = {
         k: v for k, v in {"host": host, "port": port, "db_url": db_url}.items() if v is not None
     }
-    settings = Settings(**overrides)  # type: ignore[arg-type]
+    try:
+        settings = Settings(**overrides)  # type: ignore[arg-type]
+    except ValidationError as exc:
+        for err in exc.errors(include_url=False, include_input=False):
+            name = ENV_PREFIX + "_".join(str(p) for p in err["loc"]).upper()
+            print(f"expertpid: error: {name}: {err['msg']}", file=sys.stderr)
+        return 2
     try:
         normalize_db_url(settings.database_url())
     except StoreError as exc:
@@ -36,12 +72,21 @@ def serve(host: str | None = None, port: int | None = None, db_url: str | None =
     except StoreError as exc:
         print(f"expertpid: error: {exc}", file=sys.stderr)
         return 1
+    except SQLAlchemyError as exc:  # e.g. --db names a file that is not a SQLite database
+        first = str(getattr(exc, "orig", None) or exc).strip().splitlines()[0]
+        print(
+            f"expertpid: error: {settings.database_url()}: cannot use it: {first}", file=sys.stderr
+        )
+        return 2
     app = create_app(settings)
     config = uvicorn.Config(
         app,
         host=settings.host,
         port=settings.port,
         log_level=settings.log_level.lower(),
+        http=guarded_protocol(
+            settings.header_timeout_s, settings.body_timeout_s, connection_bound(settings)
+        ),
         # Telemetry clients send nothing that matters: small messages only. A client that
         # stops answering pings is closed by uvicorn (one that stops reading, by the hub).
         ws="websockets-sansio",
@@ -50,6 +95,15 @@ def serve(host: str | None = None, port: int | None = None, db_url: str | None =
         ws_ping_timeout=20.0,
     )
     server = uvicorn.Server(config)
-    server.run()
+    try:
+        server.run()
+    except SystemExit as exc:  # uvicorn exits when it cannot bind (its log says why)
+        if exc.code in (0, None):
+            raise
+        print(
+            f"expertpid: error: cannot listen on {settings.host}:{settings.port}",
+            file=sys.stderr,
+        )
+        return 2
     # uvicorn leaves started False when the lifespan (opening the database) failed.
     return 0 if server.started else 1

@@ -7,8 +7,9 @@ file in the working directory; ``expertpid serve`` flags override them.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 ENV_PREFIX = "EXPERTPID_"
@@ -31,10 +32,45 @@ class Settings(BaseSettings):
     max_body_bytes: int = Field(
         1_048_576, ge=1024, description="largest request body accepted (413 above it)"
     )
+    header_timeout_s: float = Field(
+        10.0,
+        gt=0,
+        le=3600,
+        description="a connection whose next request's headers do not arrive within this "
+        "is closed (408 when part of them came)",
+    )
+    body_timeout_s: float = Field(
+        30.0,
+        gt=0,
+        le=3600,
+        description="a request whose body does not arrive within this (counted from its "
+        "headers) is closed with 408",
+    )
+    max_connections: int = Field(
+        1000,
+        ge=1,
+        le=1_000_000,
+        description="connections open at once; above it the one idle longest is closed, or "
+        "the new one refused with 503 (capped below the process's open-file limit)",
+    )
+    validation_threads: int = Field(
+        2,
+        ge=1,
+        le=64,
+        description="how many request bodies are parsed and validated at once (worker "
+        "threads; the event loop never does it)",
+    )
     db_busy_timeout_s: float = Field(
         10.0, gt=0, description="how long a write waits for another writer's lock (SQLite)"
     )
-    log_level: str = Field("info", description="uvicorn's log level")
+    log_level: Literal["critical", "error", "warning", "info", "debug", "trace"] = Field(
+        "info", description="uvicorn's log level"
+    )
+
+    @field_validator("log_level", mode="before")
+    @classmethod
+    def _lower_case(cls, v: object) -> object:
+        return v.lower() if isinstance(v, str) else v
 
     # --- live sessions (app/live) ----------------------------------------------------------
     live_dt_s: float = Field(

@@ -3,6 +3,8 @@ one clear message with exit status 2 for every bad input."""
 
 import csv
 import json
+import math
+import os
 import subprocess
 import sys
 
@@ -84,15 +86,54 @@ def test_negative_start_pose_is_read_as_numbers(capsys):
     assert code == 0 and json.loads(out)["duration_s"] == pytest.approx(2.0)
 
 
-def test_custom_kb_start_pose_and_offset(capsys, tmp_path):
+def trace_rows(capsys, tmp_path, name, *args):
+    path = tmp_path / f"{name}.csv"
+    code, _, err = cli(capsys, "run", "--trace", str(path), *args)
+    assert code == 0, err
+    return list(csv.DictReader(path.open()))
+
+
+def test_the_start_pose_is_the_first_rows_pose(capsys, tmp_path):
+    rows = trace_rows(capsys, tmp_path, "start", "--scenario", "line", "--duration", "1",
+                      "--start", "1.5,-2,30")  # fmt: skip
+    first = rows[0]
+    assert float(first["t"]) == 0.0
+    assert (float(first["x"]), float(first["y"])) == (1.5, -2.0)
+    assert float(first["yaw"]) == pytest.approx(math.radians(30), abs=1e-9)
+    default = trace_rows(capsys, tmp_path, "default", "--scenario", "line", "--duration", "1")
+    assert (float(default[0]["x"]), float(default[0]["y"]), float(default[0]["yaw"])) == (0, 0, 0)
+
+
+def test_an_offset_shifts_the_reference_point_by_exactly_the_offset(capsys, tmp_path):
+    base = trace_rows(capsys, tmp_path, "base", "--scenario", "circle", "--duration", "2")
+    moved = trace_rows(capsys, tmp_path, "moved", "--scenario", "circle", "--duration", "2",
+                       "--offset", "0.5,-0.25")  # fmt: skip
+    assert len(base) == len(moved) == 100
+    for b, m in zip(base, moved, strict=True):  # the UAV flies the same; the UGV does not
+        assert float(m["target_x"]) - float(b["target_x"]) == pytest.approx(0.5, abs=1e-8)
+        assert float(m["target_y"]) - float(b["target_y"]) == pytest.approx(-0.25, abs=1e-8)
+    assert base[-1]["x"] != moved[-1]["x"]
+
+
+def test_a_knowledge_base_of_one_gain_set_drives_as_the_traditional_pid(capsys, tmp_path):
+    gains = (0.7, 0.05, 0.02, 0.3, 0.01, 0.04)
     doc = kb.default_document().model_dump(mode="json")
-    doc["rules"][0][0]["linear"]["kp"] = 0.0  # never drive when close and ahead
-    p = tmp_path / "kb.json"
+    for row in doc["rules"]:
+        for cell in row:
+            cell["angular"] = dict(zip(("kp", "ki", "kd"), gains[:3], strict=True))
+            cell["linear"] = dict(zip(("kp", "ki", "kd"), gains[3:], strict=True))
+    p = tmp_path / "uniform.json"
     p.write_text(json.dumps(doc))
-    _, out, _ = cli(capsys, "run", "--scenario", "line", "--kb", str(p), "--json",
-                    "--start", "0,0,90", "--offset", "-0.5,0")  # fmt: skip
-    _, base, _ = cli(capsys, "run", "--scenario", "line", "--json")
-    assert json.loads(out) != json.loads(base)
+    common = ("--scenario", "rear", "--duration", "6")
+    expert = trace_rows(capsys, tmp_path, "expert", *common, "--controller", "expert",
+                        "--kb", str(p))  # fmt: skip
+    pid = trace_rows(capsys, tmp_path, "pid", *common, "--controller", "pid",
+                     "--pid-gains", ",".join(map(str, gains)))  # fmt: skip
+    assert len(expert) == len(pid) == 300
+    assert len({r["rule"] for r in expert}) > 1  # the expert did switch rules...
+    for e, q in zip(expert, pid, strict=True):  # ...and nothing else differs
+        for column in ("x", "y", "yaw", "e_l", "e_a", "u_linear", "u_angular", "kp_a", "kd_l"):
+            assert e[column] == q[column], (e["t"], column)
 
 
 BAD_ARGS = [
@@ -110,6 +151,30 @@ BAD_ARGS = [
     (["run", "--pid-gains=1,0,0,1,0,-1"], "each gain must be in [0, 100]"),
     (["run", "--kb", "nothere.json"], "nothere.json: cannot read"),
     (["bench", "--scenarios", "0"], "must be >= 1"),
+    # values inside the types' range but beyond what a run may ask for
+    (["run", "--duration", "1e5", "--dt", "1e-4"], "--duration: 100000 s at a control period"),
+    (["run", "--mocap-rate", "1e-20"], "--mocap-rate: must be >= 0.1"),
+    (["run", "--mocap-rate", "1e9"], "--mocap-rate: must be <= 10000"),
+    (["run", "--pose-noise", "1e300"], "--pose-noise: must be <= 10"),
+    (["run", "--dt", "1e-9"], "--dt: must be >= 0.0001"),
+    (["run", "--seed", "-1"], "--seed: must be >= 0"),
+    (["run", "--seed", str(2**63)], "--seed: must be < 9.22337e+18"),
+    (["run", "--start", "1e300,0,0"], "--start (value 1): must be <= 10000"),
+    (["run", "--command-scale", "1e9"], "--command-scale: must be <= 1000"),
+    (["run", "--window", "0"], "--window: must be > 0"),
+    (["run", "--steady-window", "nan"], "--steady-window: must be a finite number"),
+    (["run", "--arrival-radius", "-1"], "--arrival-radius: must be >= 0"),
+    (["compare", "--floor-noise", "0.9"], "--floor-noise: must be <= 0.5"),
+    (["sweep", "--scales", "0,1"], "--scales: 0 must be > 0"),
+    (["sweep", "--speeds", ",".join(["1"] * 21)], "--speeds: 1 to 20 values"),
+    (["bench", "--steps", "1000000000000"], "--steps: '1000000000000' must be <= 5000000"),
+    (["bench", "--scenarios", "10000000"], "must be <= 100000"),
+    (["serve", "--port", "70000"], "--port: '70000' must be <= 65535"),
+    (["serve", "--port", "-1"], "--port: '-1' must be >= 0"),
+    # special files: refused by their kind, unread
+    (["run", "--kb", "/dev/zero"], "/dev/zero: not a regular file (a character device)"),
+    (["run", "--scenario", "/dev/urandom"], "/dev/urandom: not a regular file"),
+    (["compare", "--kb", "."], ".: not a regular file (a directory)"),
 ]
 
 
@@ -117,7 +182,7 @@ BAD_ARGS = [
 def test_bad_arguments_exit_2_with_one_message(args, message, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     proc = subprocess.run([sys.executable, "-m", "app.cli", *args], capture_output=True,
-                          text=True, timeout=120)  # fmt: skip
+                          text=True, timeout=60)  # fmt: skip
     assert proc.returncode == 2, proc.stderr
     assert message in proc.stderr
     assert "Traceback" not in proc.stderr
@@ -131,6 +196,10 @@ BAD_CSV = [
     ("t,x,y\n0,0,0\n1,NaN,0\n", ":3: column x: 'NaN' is not finite"),
     ("t,x,y\n0,0,0\n0,1,0\n", ":3: time 0 s is not after"),
     ("t,x,y\n0,0,0\n1,1e9,0\n", ":3: column x: 1e+09 m is beyond"),
+    (
+        "t,x,y\n0,0,0\n1," + "1" * 140_000 + ",0\n",
+        "flight.csv:3: not a CSV file (field larger than field limit",
+    ),
 ]
 
 
@@ -163,17 +232,142 @@ def test_unwritable_trace_exits_2(tmp_path, capsys):
     assert code == 2 and "cannot write the trace" in err
 
 
-def test_bench_prints_its_figures(capsys):
+def test_bench_prints_figures_that_agree_with_each_other(capsys):
     code, out, _ = cli(capsys, "bench", "--scenarios", "64", "--steps", "50", "--json")
     assert code == 0
     r = json.loads(out)
-    for key in (
-        "robot_steps_per_s",
-        "single_robot_steps_per_s",
-        "reference_robot_steps_per_s",
-        "speedup_vs_reference",
-        "single_step_us",
-        "memory_ratio_10x_steps",
-    ):
-        assert r[key] > 0, key
-    assert r["scenarios"] == 64 and r["steps"] == 50
+    assert (r["scenarios"], r["steps"]) == (64, 50)
+    # a rate is the work done over the time it took
+    assert r["robot_steps_per_s"] * r["batch_seconds"] == pytest.approx(64 * 50, rel=1e-9)
+    assert r["single_robot_steps_per_s"] * r["single_step_us"] == pytest.approx(1e6, rel=1e-9)
+    reference = r["reference_robot_steps_per_s"]
+    assert r["speedup_vs_reference"] == pytest.approx(r["robot_steps_per_s"] / reference)
+    assert r["single_speedup_vs_reference"] == pytest.approx(
+        r["single_robot_steps_per_s"] / reference
+    )
+    (short, m_short), (long, m_long) = r["memory_peak_bytes"].items()
+    assert (short, long) == ("5_steps", "50_steps")
+    assert r["memory_ratio_10x_steps"] == pytest.approx(m_long / m_short)
+    assert 0 < reference < r["robot_steps_per_s"]  # compiled beats interpreted
+
+
+def test_a_fifo_is_refused_by_its_kind_without_waiting_for_a_writer(tmp_path):
+    fifo = tmp_path / "pipe.csv"
+    os.mkfifo(fifo)
+    for flag in ("--kb", "--scenario"):
+        proc = subprocess.run([sys.executable, "-m", "app.cli", "run", flag, str(fifo)],
+                              capture_output=True, text=True, timeout=60)  # fmt: skip
+        assert proc.returncode == 2
+        assert f"{fifo}: not a regular file (a FIFO)" in proc.stderr
+
+
+def test_a_file_over_the_size_limit_is_refused_before_it_is_read(tmp_path, capsys):
+    from app.cli import MAX_CSV_FILE_BYTES
+    from kb.document import MAX_FILE_BYTES
+
+    for flag, name, limit in (("--kb", "kb.json", MAX_FILE_BYTES),
+                              ("--scenario", "flight.csv", MAX_CSV_FILE_BYTES)):  # fmt: skip
+        p = tmp_path / name
+        with p.open("wb") as f:  # sparse: costs no disk, and reading it would cost time
+            f.truncate(limit + 1)
+        code, out, err = cli(capsys, "run", flag, str(p))
+        assert code == 2 and out == ""
+        assert f"{p}: {limit + 1} bytes, more than the limit of {limit} bytes" in err
+
+
+def test_cr_only_line_endings_read_as_lines(tmp_path, capsys):
+    rows = ["t,x,y", "0,1,0", "2,1,1", "4,0,1"]
+    runs = []
+    for ending in ("\n", "\r\n", "\r"):
+        p = tmp_path / f"flight{len(runs)}.csv"
+        p.write_bytes(ending.join(rows).encode() + ending.encode())
+        code, out, err = cli(capsys, "run", "--scenario", str(p), "--json")
+        assert code == 0, err
+        runs.append(json.loads(out))
+    assert runs[0] == runs[1] == runs[2]
+    assert runs[0]["duration_s"] == pytest.approx(4.0)
+
+
+def test_serve_settings_and_databases_it_cannot_use_exit_2(tmp_path, capsys, monkeypatch):
+    from app.server import serve
+
+    monkeypatch.setenv("EXPERTPID_MAX_BODY_BYTES", "abc")
+    assert serve() == 2
+    assert "EXPERTPID_MAX_BODY_BYTES: Input should be a valid integer" in capsys.readouterr().err
+    monkeypatch.delenv("EXPERTPID_MAX_BODY_BYTES")
+    not_sqlite = tmp_path / "notes.db"
+    not_sqlite.write_text("these are my notes, not a database\n" * 100)
+    assert serve(db_url=f"sqlite:///{not_sqlite}") == 2
+    err = capsys.readouterr().err
+    assert "cannot use it: file is not a database" in err and "Traceback" not in err
+    assert not_sqlite.read_text().startswith("these are my notes")
+    monkeypatch.setenv("EXPERTPID_LOG_LEVEL", "loud")
+    assert serve() == 2
+    assert "EXPERTPID_LOG_LEVEL: Input should be 'critical'" in capsys.readouterr().err
+    monkeypatch.delenv("EXPERTPID_LOG_LEVEL")
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        assert serve(port=port, db_url=f"sqlite:///{tmp_path / 'ok.db'}") == 2
+    assert f"cannot listen on 127.0.0.1:{port}" in capsys.readouterr().err
+
+
+def test_json_output_is_json_and_a_run_that_diverges_says_so(capsys, monkeypatch):
+    import dataclasses
+
+    from sim.engine import Batch
+
+    real = Batch.metrics
+
+    def diverged(self):
+        return [dataclasses.replace(m, average_deviation_m=math.nan,
+                                    overshoot_m=math.inf) for m in real(self)]  # fmt: skip
+
+    monkeypatch.setattr(Batch, "metrics", diverged)
+    for command in ("run", "compare"):
+        code, out, err = cli(capsys, command, "--duration", "1", "--json")
+        assert code == 1
+        data = json.loads(out, parse_constant=lambda c: pytest.fail(f"{c} in JSON"))
+        first = data if command == "run" else data["pid"]
+        assert first["average_deviation_m"] is None and first["overshoot_m"] is None
+        assert "average_deviation_m, overshoot_m not finite" in first["diverged"]
+        assert "diverged" in err
+
+
+def test_the_trace_is_written_as_the_run_goes_exactly_as_the_engine_records_it(capsys, tmp_path):
+    from app.cli import TRACE_CHUNK
+    from sim.engine import simulate
+    from sim.scenarios import RunSpec, build_case
+
+    path = tmp_path / "trace.csv"
+    duration = (2 * TRACE_CHUNK + 17) * 0.02  # three chunks, the last a partial one
+    code, _, _ = cli(capsys, "run", "--scenario", "random", "--seed", "3", "--duration",
+                     repr(duration), "--trace", str(path))  # fmt: skip
+    assert code == 0
+    case = build_case(RunSpec(scenario="random", seed=3, duration_s=duration),
+                      kb.default_document().to_table())  # fmt: skip
+    expected = tmp_path / "expected.csv"
+    simulate(case).trace.write_csv(expected)
+    assert path.read_text() == expected.read_text()
+
+
+def peak_rss_mb(*args: str) -> float:
+    code = ("import resource, sys; from app.cli import main; sys.stdout = open('/dev/null', 'w');"
+            f"main({list(args)!r}); sys.stderr.write(str(resource.getrusage("
+            "resource.RUSAGE_SELF).ru_maxrss))")  # fmt: skip
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=300)  # fmt: skip
+    return int(proc.stderr.strip().splitlines()[-1]) / 1024
+
+
+@pytest.mark.slow
+def test_memory_of_a_run_does_not_grow_with_its_duration(tmp_path):
+    short = peak_rss_mb("run", "--duration", "20", "--json")
+    long = peak_rss_mb("run", "--duration", "20000", "--json")  # a million control periods
+    assert long - short < 30, (short, long)
+    traced = peak_rss_mb("run", "--duration", "4000", "--trace", str(tmp_path / "t.csv"))
+    assert traced - short < 30, (short, traced)
+    assert sum(1 for _ in (tmp_path / "t.csv").open()) == 200_001

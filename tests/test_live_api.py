@@ -115,7 +115,7 @@ def test_two_sessions_are_independent(server: LiveServer, http: httpx.Client) ->
         until(ws, is_frame(0.2))
     got_b = http.get(f"/api/sessions/{b['id']}").json()
     assert got_b["t"] == 0 and got_b["state"] == "paused"
-    assert got_b["settings"]["command_scale"] is None and got_b["kb"]["kb_id"] == "default"
+    assert got_b["settings"]["command_scale"] == 4.0 and got_b["kb"]["kb_id"] == "default"
     assert got_b["settings"]["controller"] == "expert"
     got_a = http.get(f"/api/sessions/{a['id']}").json()
     assert got_a["settings"]["command_scale"] == 2.0 and got_a["kb"]["sha256"]

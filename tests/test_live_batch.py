@@ -12,9 +12,9 @@ from live_support import FakeClock
 import kb
 from app.cli import main
 from app.live.loop import TickLoop
-from app.live.options import RunOptions
 from app.live.runlog import write_csv
 from app.live.sessions import KnowledgeBase, SessionManager
+from app.options import RunOptions
 from sim import layout as L
 from sim.engine import simulate
 from sim.scenarios import build_case

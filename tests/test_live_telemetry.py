@@ -16,8 +16,8 @@ from live_support import FakeClock, LiveServer
 from websockets.sync.client import connect
 
 import kb
-from app.live.options import RunOptions
 from app.live.sessions import KnowledgeBase, SessionLimit, SessionManager
+from app.options import RunOptions
 
 pytestmark = pytest.mark.slow
 

@@ -8,10 +8,10 @@ from typing import Annotated, Any
 
 from anyio import to_thread
 from fastapi import APIRouter, Body, Depends, Query, Request, Response, WebSocket
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from app.api.kbs import _document_from_body, _parse_json_body, off_the_loop
 from app.errors import BODY_RESPONSES, COMMON_RESPONSES, ApiError, Problem, problem_response
-from app.live.options import RunOptions
 from app.live.runlog import write_csv, write_mcap
 from app.live.sessions import (
     MAX_RTF,
@@ -26,13 +26,8 @@ from app.live.sessions import (
     frame_text,
 )
 from app.live.telemetry import TelemetryHub
-from app.schemas import KnowledgeBaseWrite
-from kb.document import (
-    KnowledgeBaseDocument,
-    KnowledgeBaseError,
-    default_document,
-    describe_validation_error,
-)
+from app.options import RunOptions
+from kb.document import KnowledgeBaseDocument, default_document, error_location
 from kb.store import DEFAULT_KB_ID, KnowledgeBaseStore, NotFound
 from sim import layout as L
 from sim.target import ScenarioError, parse_trajectory_csv
@@ -60,18 +55,6 @@ class SessionCreate(RunOptions):
         None, strict=True, ge=1, description="its version (default: the newest)"
     )
     real_time_factor: RealTimeFactor = Field(1.0, description="simulated s per wall s")
-
-
-SessionPatch = create_model(  # type: ignore[call-overload]
-    "SessionPatch",
-    __config__=ConfigDict(extra="forbid"),
-    __doc__="Settings to change; the others stay. null sets an optional field back to its "
-    "default. The robot's state carries on; a new start pose applies at the next reset.",
-    **{
-        name: (Any, Field(None, description=f.description))
-        for name, f in SessionCreate.model_fields.items()
-    },
-)
 
 
 class KnowledgeBaseRef(BaseModel):
@@ -207,20 +190,27 @@ def stored_kb(
     return _compiled(v.document, kb_id=kb_id, version=version)
 
 
-def draft_kb(data: dict[str, Any]) -> KnowledgeBase:
-    """A draft document, validated as POST /api/kbs validates it (strictly)."""
-    try:
-        doc = KnowledgeBaseWrite.model_validate(data, strict=True).document()
-    except ValidationError as exc:
-        raise KnowledgeBaseError("body", describe_validation_error(exc)) from None
+def draft_kb(raw: bytes) -> KnowledgeBase:
+    """A draft document, parsed and validated as POST /api/kbs does it."""
+    doc = _document_from_body(raw, None, "body")
     return _compiled(doc, sha256=content_hash(doc.model_dump(mode="json")))
+
+
+def _problems(exc: ValidationError) -> list[str]:
+    """'field: reason' lines; a check across fields names its field in its message."""
+    lines = []
+    for err in exc.errors(include_url=False, include_input=False):
+        msg = str(err["msg"]).removeprefix("Value error, ")
+        loc = tuple(err["loc"])
+        lines.append(f"{error_location(loc)}: {msg}" if loc else msg)
+    return lines
 
 
 def _options(data: dict[str, Any]) -> tuple[RunOptions, float, str | None, int | None]:
     try:
         body = SessionCreate.model_validate(data)
     except ValidationError as exc:
-        raise ApiError(422, describe_validation_error(exc)) from None
+        raise ApiError(422, _problems(exc)) from None
     opts = RunOptions.model_validate(body.model_dump(include=set(RunOptions.model_fields)))
     return opts, body.real_time_factor, body.kb_id, body.kb_version
 
@@ -232,18 +222,45 @@ def _bad(exc: BadSetting) -> ApiError:
 # --- routes -------------------------------------------------------------------------------
 
 
+def _body_schema(model: type[BaseModel], patch: bool = False) -> dict[str, Any]:
+    schema = model.model_json_schema(ref_template="#/components/schemas/{model}")
+    if patch:
+        schema = {
+            "type": "object",
+            "additionalProperties": False,
+            "properties": {
+                k: {"anyOf": [{k2: v2 for k2, v2 in v.items() if k2 != "default"},
+                              {"type": "null"}]}
+                for k, v in schema["properties"].items()
+            },
+        }  # fmt: skip
+    return {"required": not patch, "content": {"application/json": {"schema": schema}}}
+
+
+async def _json_object(request: Request, optional: bool = False) -> dict[str, Any]:
+    """The body as a JSON object, parsed as the library parses its bodies; empty: {} when
+    optional."""
+    raw = await request.body()
+    if optional and not raw.strip():
+        return {}
+    data = _parse_json_body(raw, empty=(422, "(body): a JSON object is required"), merge=True)
+    if not isinstance(data, dict):
+        raise ApiError(422, ["(body): must be a JSON object"])
+    return data
+
+
 @router.post(
     "",
     status_code=201,
     summary="Start a live session (paused at t = 0)",
     responses={429: {"model": Problem, "description": "Too many sessions (Retry-After)"}},
+    openapi_extra={"requestBody": {**_body_schema(SessionCreate), "required": False}},
 )
-async def create_session(
-    m: Manager, request: Request, response: Response, body: SessionCreate | None = None
-) -> SessionRead:
+async def create_session(m: Manager, request: Request, response: Response) -> SessionRead:
     """Fields are `expertpid run`'s options, all optional with the CLI's defaults, plus
-    kb_id / kb_version and real_time_factor. The answer names the viewer URL."""
-    data = (body or SessionCreate()).model_dump(exclude_unset=True)
+    kb_id / kb_version and real_time_factor (no body: all defaults). The answer names the
+    viewer URL."""
+    data = await _json_object(request, optional=True)
     opts, rtf, kb_id, kb_version = _options(data)
     store = request.app.state.store
     kb = await to_thread.run_sync(lambda: stored_kb(store, kb_id, kb_version))
@@ -272,15 +289,21 @@ async def get_session(session_id: str, m: Manager) -> SessionRead:
     return _read(m, _session(m, session_id))
 
 
-@router.patch("/{session_id}", summary="Change settings between two steps", responses=NOT_FOUND)
+@router.patch(
+    "/{session_id}",
+    summary="Change settings between two steps",
+    responses=NOT_FOUND,
+    openapi_extra={"requestBody": _body_schema(SessionCreate, patch=True)},
+)
 async def patch_session(
     session_id: str,
     m: Manager,
     request: Request,
-    patch: SessionPatch,
 ) -> SessionRead:
+    """Any fields of POST's body; the others stay. null sets an optional field back to its
+    default. The robot's state carries on; a new start pose applies at the next reset."""
     s = _session(m, session_id)
-    sent = patch.model_dump(exclude_unset=True)
+    sent = await _json_object(request)
     with m.lock:
         current = m.settings_of(s)
     merged = {k: v for k, v in {**current, **sent}.items() if v is not None}
@@ -360,21 +383,20 @@ KB_BODY: dict[str, Any] = {
 async def put_session_kb(session_id: str, m: Manager, request: Request) -> SessionRead:
     """The body is a knowledge-base document (a draft, validated as the library validates
     it) or `{"kb_id": ..., "version": ...}` for a stored one (version: default newest)."""
-    from app.api.kbs import _parse_json_body
-
     _session(m, session_id)
-    data = _parse_json_body(await request.body())
+    raw = await request.body()
+    data = _parse_json_body(raw, empty=(422, "(body): a JSON document is required"))
     if not isinstance(data, dict):
         raise ApiError(422, ["(body): must be a JSON object"])
     if "kb_id" in data:
         try:
             ref = KnowledgeBaseRef.model_validate(data)
         except ValidationError as exc:
-            raise ApiError(422, describe_validation_error(exc)) from None
+            raise ApiError(422, _problems(exc)) from None
         store = request.app.state.store
         kb = await to_thread.run_sync(lambda: stored_kb(store, ref.kb_id, ref.version))
     else:
-        kb = draft_kb(data)
+        kb = await off_the_loop(request, lambda: draft_kb(raw))
     try:
         s = m.update(session_id, kb=kb)
     except UnknownSession:

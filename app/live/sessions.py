@@ -23,8 +23,8 @@ from typing import Any, Literal
 
 import numpy as np
 
-from app.live.options import RunOptions
 from app.live.runlog import RunLog
+from app.options import RunOptions
 from sim import layout as L
 from sim.engine import Case, Pool
 from sim.expert import RuleTable, infer, wrap_angle
