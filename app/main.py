@@ -5,19 +5,20 @@ from __future__ import annotations
 
 import asyncio
 import math
+import sys
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 from typing import Any
 
 import numpy as np
 from anyio import CapacityLimiter, to_thread
-from fastapi import FastAPI
+from fastapi import APIRouter, FastAPI
 from pydantic import BaseModel
 
 from app.api import health, kbs, sessions
 from app.errors import StrictJSONResponse, install_error_handlers
 from app.live.loop import TickLoop
-from app.live.sessions import SessionManager
+from app.live.sessions import SessionManager, UnknownSession
 from app.live.telemetry import TelemetryHub
 from app.middleware import BodySizeLimit, HeadAsGet
 from app.schemas import KnowledgeBaseWrite
@@ -56,6 +57,26 @@ def scene_view_factory() -> Callable[[str, Callable[[str, dict[str, Any]], None]
     return SceneView  # type: ignore[no-any-return,unused-ignore]
 
 
+def _viewer_router(app: FastAPI) -> APIRouter | None:
+    """The routes of the sessions' 3D views (app.live.viewer), when viser is installed."""
+    try:
+        from app.live.viewer import viewer_router  # type: ignore[import-not-found,unused-ignore]
+    except ImportError:
+        return None
+
+    def get_view(session_id: str) -> Any:
+        manager: SessionManager | None = getattr(app.state, "live", None)
+        if manager is None:
+            return None
+        try:
+            return manager.view_of(session_id)
+        except UnknownSession:
+            return None
+
+    router: APIRouter = viewer_router(get_view)
+    return router
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or Settings()
 
@@ -86,6 +107,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             hub = TelemetryHub(asyncio.get_running_loop(), settings.telemetry_stall_s, on_watchers)
             manager.publish = hub.publish
             loop = TickLoop(settings.live_dt_s, manager.tick)
+            # A thread waking for its tick waits for the GIL up to the switch interval (5 ms
+            # by default) while another thread runs Python: keep it a small share of a period.
+            sys.setswitchinterval(min(sys.getswitchinterval(), settings.live_dt_s / 20))
             app.state.live, app.state.hub, app.state.loop = manager, hub, loop
             loop.start()
             try:
@@ -111,6 +135,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(kbs.router)
     app.include_router(sessions.router)
     app.include_router(sessions.stats_router)
+    if settings.scene_view and (viewer := _viewer_router(app)) is not None:
+        app.include_router(viewer)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
     app.add_middleware(HeadAsGet)
     return app

@@ -261,6 +261,7 @@ async def create_session(m: Manager, request: Request, response: Response) -> Se
     kb_id / kb_version and real_time_factor (no body: all defaults). The answer names the
     viewer URL."""
     data = await _json_object(request, optional=True)
+    data.setdefault("dt_s", m.dt_s)  # the server's control period unless one is asked for
     opts, rtf, kb_id, kb_version = _options(data)
     store = request.app.state.store
     kb = await to_thread.run_sync(lambda: stored_kb(store, kb_id, kb_version))

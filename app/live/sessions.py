@@ -30,7 +30,16 @@ from sim.engine import Case, Pool
 from sim.expert import RuleTable, infer, wrap_angle
 from sim.metrics import finalize
 from sim.scenarios import build_case
-from sim.target import BUILTIN, TGT_HOLD, TGT_TABLE, ScenarioError, TargetSpec, hold, resolve
+from sim.target import (
+    BUILTIN,
+    TGT_HOLD,
+    TGT_TABLE,
+    ScenarioError,
+    TargetSpec,
+    hold,
+    parse_trajectory_csv,
+    resolve,
+)
 
 log = logging.getLogger("expertpid.live")
 
@@ -392,6 +401,7 @@ class SessionManager:
                 changed = True
             if changed:
                 self._event(s, "settings", settings=self.settings_of(s))
+                self._view_settings(s)
             if kb is not None:
                 s.kb = kb
                 self._event(s, "kb", kb=kb.provenance())
@@ -409,6 +419,7 @@ class SessionManager:
             s.case, s.options, s.uploaded, s.held = case, opts, target, None
             s.dirty = True
             self._event(s, "settings", settings=self.settings_of(s))
+            self._view_settings(s)
             return s
 
     def hold_uav(self, session_id: str, x_m: float, y_m: float) -> Session:
@@ -450,6 +461,9 @@ class SessionManager:
         elif name == "speed":
             factor = float(args["factor"])
             self.update(sid, real_time_factor=min(MAX_RTF, max(MIN_RTF, factor)))
+        elif name == "scenario" and "csv_text" in args:
+            source = str(args.get("filename") or "upload.csv")
+            self.set_scenario_csv(sid, parse_trajectory_csv(str(args["csv_text"]), source))
         elif name in ("scenario", "controller"):
             s = self._session(sid)
             opts = RunOptions.model_validate({**s.options.model_dump(), name: args["name"]})
@@ -472,20 +486,39 @@ class SessionManager:
                 log.warning("session %s: command %s %r refused: %s", sid, name, args, exc)
 
     def view_of(self, session_id: str) -> Any:
-        """The session's 3D view, made on first use (None when views are off)."""
+        """The session's 3D view, made and started on first use (None when views are off);
+        raises UnknownSession. The view's server starts outside the lock: ticks go on."""
         with self.lock:
             s = self._session(session_id)
-            if s.view is None and self.make_view is not None:
-                sid = s.id
+            if s.view is not None or self.make_view is None:
+                return s.view
 
-                def on_command(name: str, args: dict[str, Any]) -> None:
-                    self.command(sid, name, args)
+        def on_command(name: str, args: dict[str, Any]) -> None:
+            self.command(session_id, name, args)
 
-                s.view = self.make_view(sid, on_command)
-                s.view.start()
-                self._view_rules(s)
-                s.dirty = True
-            return s.view
+        view = self.make_view(session_id, on_command)
+        view.start()
+        with self.lock:
+            s2 = self.sessions.get(session_id)
+            if s2 is None or s2.view is not None:  # gone, or made meanwhile by another call
+                view.stop()
+                if s2 is None:
+                    raise UnknownSession(session_id)
+                return s2.view
+            s2.view = view
+            self._view_rules(s2)
+            self._view_settings(s2)
+            s2.dirty = True
+            return view
+
+    def _view_settings(self, s: Session) -> None:
+        show = getattr(s.view, "show_settings", None)
+        if show is not None:
+            try:
+                show(speed=s.real_time_factor, scenario=s.options.scenario,
+                     controller=s.options.controller)  # fmt: skip
+            except Exception:
+                log.exception("the 3D view of session %s failed to show its settings", s.id)
 
     def _view_rules(self, s: Session) -> None:
         if s.view is not None:
