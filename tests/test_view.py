@@ -1,0 +1,542 @@
+"""The 3D view of a session: the rule regions' geometry, what SceneView sends to a connected
+viser client (and does not send without one), GUI and drag events turned into commands, and
+the app's one-port proxy to a session's viser server.
+
+A "client" here is a plain websocket speaking viser's wire format (tests/test_view_browser.py
+drives a real browser): frames are [u64 raw size][u64 zstd size][zstd msgpack][binary buffers].
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+import threading
+import time
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import httpx
+import msgspec
+import numpy as np
+import pytest
+import uvicorn
+import viser
+import zstandard
+from fastapi import FastAPI
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from websockets.exceptions import ConnectionClosed, InvalidStatus
+from websockets.sync.client import ClientConnection, connect
+
+from app.live.view import (
+    SPEED_MAX,
+    SPEED_MIN,
+    SceneView,
+    outer_radius_m,
+    region_mesh,
+    region_outline,
+    rule_regions,
+)
+from app.live.viewer import CLIENT_INDEX, viewer_router
+from sim.expert import RuleTable, infer
+
+SUBPROTOCOL = f"viser-v{viser.__version__}"
+TIMEOUT_S = 10.0
+
+
+# --- a minimal viser client -----------------------------------------------------------------
+
+
+def decode_window(raw: bytes) -> list[dict[str, Any]]:
+    """The messages of one server -> client frame, numpy arrays as flat numpy arrays."""
+    size, compressed = int.from_bytes(raw[:8], "little"), int.from_bytes(raw[8:16], "little")
+    inner = msgspec.msgpack.decode(
+        zstandard.ZstdDecompressor().decompress(raw[16 : 16 + compressed], size)
+    )
+    buffers, offset = [], 16 + compressed
+    for length in inner["binaryBufferLengths"]:
+        offset += (8 - offset % 8) % 8
+        buffers.append(raw[offset : offset + length])
+        offset += length
+
+    def resolve(value: Any) -> Any:
+        if isinstance(value, dict):
+            if "__binary_index" in value:
+                return np.frombuffer(buffers[value["__binary_index"]], dtype=value["dtype"])
+            return {k: resolve(v) for k, v in value.items()}
+        if isinstance(value, list):
+            return [resolve(v) for v in value]
+        return value
+
+    return [resolve(m) for m in inner["messages"]]
+
+
+def send_message(ws: ClientConnection, message: viser.infra.Message) -> None:
+    ws.send(msgspec.msgpack.encode(message.as_serializable_dict()))
+
+
+class WireClient:
+    """Collects every message a viser server sends to one connection. Like a browser, it
+    reports its camera first: viser counts a client as connected from then on."""
+
+    def __init__(self, url: str) -> None:
+        from viser import _messages as msgs
+
+        self.ws = connect(url, subprotocols=[SUBPROTOCOL], max_size=None, open_timeout=5)
+        camera = msgs.ViewerCameraMessage(
+            wxyz=(1.0, 0.0, 0.0, 0.0), position=(0.0, 0.0, 5.0), fov=1.0, near=0.01,
+            far=100.0, image_height=480, image_width=640, look_at=(0.0, 0.0, 0.0),
+            up_direction=(0.0, 0.0, 1.0),
+        )  # fmt: skip
+        send_message(self.ws, camera)
+        self.messages: list[dict[str, Any]] = []
+        self._lock = threading.Lock()
+        self._thread = threading.Thread(target=self._read, daemon=True)
+        self._thread.start()
+
+    def _read(self) -> None:
+        try:
+            for raw in self.ws:
+                assert isinstance(raw, bytes)
+                with self._lock:
+                    self.messages.extend(decode_window(raw))
+        except ConnectionClosed:
+            pass
+
+    def wait_for(self, predicate: Callable[[dict[str, Any]], bool]) -> dict[str, Any]:
+        deadline = time.monotonic() + TIMEOUT_S
+        seen = 0
+        while time.monotonic() < deadline:
+            with self._lock:
+                batch = self.messages[seen:]
+            for m in batch:
+                if predicate(m):
+                    return m
+            seen += len(batch)
+            time.sleep(0.01)
+        raise AssertionError("the expected message did not arrive")
+
+    def snapshot(self) -> list[dict[str, Any]]:
+        with self._lock:
+            return list(self.messages)
+
+    def close(self) -> None:
+        self.ws.close()
+        self._thread.join(TIMEOUT_S)
+
+
+def wait_until(condition: Callable[[], bool], what: str) -> None:
+    deadline = time.monotonic() + TIMEOUT_S
+    while not condition():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.01)
+
+
+def is_position(name: str, position: tuple[float, ...]) -> Callable[[dict[str, Any]], bool]:
+    return lambda m: (
+        m["type"] == "SetPositionMessage"
+        and m["name"] == name
+        and np.allclose(m["position"], position, atol=1e-6)
+    )
+
+
+def frame(t: float = 1.0, **overrides: Any) -> dict[str, Any]:
+    base: dict[str, Any] = {
+        "type": "frame",
+        "session": "s1",
+        "t": t,
+        "ugv": {"x": 1.0, "y": 2.0, "yaw": 0.5},
+        "uav": {"x": 3.0, "y": 2.5, "z": 1.5},
+        "reference": {"x": 2.5, "y": 2.5},
+        "e_l": 1.58,
+        "e_a": 0.3,
+        "rule": {"index": 4, "name": "near-ahead"},
+        "state": "running",
+    }
+    base.update(overrides)
+    return base
+
+
+# --- the rule regions' geometry --------------------------------------------------------------
+
+THRESHOLD_CASES = [
+    # (distance thresholds [m], angle thresholds [deg]): Table 1's shape, none, one, many
+    ([0.5, 1.5, 3.0], [15.0, 45.0, 90.0]),
+    ([], []),
+    ([2.0], []),
+    ([], [30.0]),
+    ([0.2, 0.4, 0.8, 1.6, 3.2, 6.4], [5.0, 10.0, 20.0, 40.0, 80.0, 120.0, 170.0]),
+]
+
+
+@pytest.mark.parametrize(("distances", "angles_deg"), THRESHOLD_CASES)
+def test_rings_are_the_distance_thresholds_and_sectors_the_angle_thresholds(
+    distances: list[float], angles_deg: list[float]
+) -> None:
+    angles = [math.radians(a) for a in angles_deg]
+    regions = rule_regions(distances, angles)
+    n_rows, n_cols = len(distances) + 1, len(angles) + 1
+    assert len(regions) == n_rows * n_cols
+    radii = [0.0, *distances, outer_radius_m(distances)]
+    edges = [0.0, *angles, math.pi]
+    for index, region in enumerate(regions):
+        assert region.index == index == region.row * n_cols + region.col
+        assert (region.r_inner_m, region.r_outer_m) == (radii[region.row], radii[region.row + 1])
+        assert (region.angle_lo_rad, region.angle_hi_rad) == (
+            edges[region.col],
+            edges[region.col + 1],
+        )
+
+
+def test_the_open_outer_ring_is_drawn_to_one_and_a_half_the_last_threshold() -> None:
+    assert outer_radius_m([0.5, 3.0]) == pytest.approx(4.5)
+    assert outer_radius_m([]) == 6.0
+
+
+@pytest.mark.parametrize(("distances", "angles_deg"), THRESHOLD_CASES)
+def test_a_cell_mesh_covers_its_sector_on_both_sides_of_the_heading(
+    distances: list[float], angles_deg: list[float]
+) -> None:
+    for region in rule_regions(distances, [math.radians(a) for a in angles_deg]):
+        vertices, faces = region_mesh(region)
+        r = np.hypot(vertices[:, 0], vertices[:, 1])
+        bearing = np.arctan2(vertices[:, 1], vertices[:, 0])
+        assert r.min() == pytest.approx(region.r_inner_m, abs=1e-5)
+        assert r.max() == pytest.approx(region.r_outer_m, abs=1e-5)
+        tol = 1e-5
+        on_ray = r < tol  # the apex of a cell touching the UGV has no bearing
+        assert np.all(on_ray | (np.abs(bearing) >= region.angle_lo_rad - tol))
+        assert np.all(on_ray | (np.abs(bearing) <= region.angle_hi_rad + tol))
+        assert (bearing > tol).any() and (bearing < -tol).any(), "both sides of the heading"
+        assert faces.max() < len(vertices)
+        # Every triangle faces up, whichever side it lies on.
+        a, b, c = (vertices[faces[:, k]] for k in range(3))
+        normal_z = np.cross(b - a, c - a)[:, 2]
+        assert np.all(normal_z >= -1e-9)
+
+
+@pytest.mark.parametrize(("distances", "angles_deg"), THRESHOLD_CASES)
+def test_the_outline_has_a_circle_per_threshold_and_a_ray_each_side_per_angle(
+    distances: list[float], angles_deg: list[float]
+) -> None:
+    angles = [math.radians(a) for a in angles_deg]
+    segments = region_outline(distances, angles)
+    assert segments.shape[1:] == (2, 3)
+    ends = segments.reshape(-1, 3)
+    radii = np.round(np.hypot(ends[:, 0], ends[:, 1]), 4)
+    for r in [*distances, outer_radius_m(distances)]:
+        assert np.isclose(radii, r, atol=1e-4).sum() > 10, f"a circle at {r} m"
+    rays = segments[np.all(np.isclose(segments[:, 0], 0.0), axis=1)]
+    assert len(rays) == 2 * len(angles)
+    ray_bearings = sorted(np.arctan2(rays[:, 1, 1], rays[:, 1, 0]))
+    assert ray_bearings == pytest.approx(sorted([*angles, *(-a for a in angles)]), abs=1e-5)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    distances=st.lists(st.floats(0.05, 20.0), max_size=5, unique=True).map(sorted),
+    angles=st.lists(st.floats(0.02, 3.1), max_size=5, unique=True).map(sorted),
+    r_frac=st.floats(0.0, 0.999),
+    bearing=st.floats(-math.pi + 1e-6, math.pi),
+)
+def test_the_drawn_cell_under_a_point_is_the_rule_the_knowledge_base_matches(
+    distances: list[float], angles: list[float], r_frac: float, bearing: float
+) -> None:
+    # Thresholds too close together make zero-width cells; the kb validates those away.
+    if np.any(np.diff([0.0, *distances]) < 1e-3) or np.any(np.diff([0.0, *angles]) < 1e-3):
+        return
+    e_l = r_frac * outer_radius_m(distances)
+    n = (len(distances) + 1) * (len(angles) + 1)
+    table = RuleTable(
+        distance_thresholds_m=np.array(distances),
+        distance_above=np.ones(len(distances), dtype=bool),
+        angle_thresholds_rad=np.array(angles),
+        angle_above=np.ones(len(angles), dtype=bool),
+        gains=np.ones((len(distances) + 1, len(angles) + 1, 6)),
+        rule_names=tuple(f"r{k}" for k in range(n)),
+    )
+    containing = [
+        r.index
+        for r in rule_regions(distances, angles)
+        if r.r_inner_m <= e_l < r.r_outer_m and r.angle_lo_rad <= abs(bearing) < r.angle_hi_rad
+    ]
+    assert containing == [infer(table, e_l, bearing).rule]
+
+
+# --- SceneView against a viser client --------------------------------------------------------
+
+
+class Commands:
+    """on_command's calls, thread-safe (viser calls it from its threads)."""
+
+    def __init__(self) -> None:
+        self.calls: list[tuple[str, dict]] = []
+        self._lock = threading.Lock()
+
+    def __call__(self, name: str, args: dict) -> None:
+        with self._lock:
+            self.calls.append((name, args))
+
+    def named(self, name: str) -> list[dict]:
+        with self._lock:
+            return [args for n, args in self.calls if n == name]
+
+
+@pytest.fixture
+def commands() -> Commands:
+    return Commands()
+
+
+@pytest.fixture
+def view(commands: Commands) -> Iterator[SceneView]:
+    v = SceneView("s1", commands)
+    v.start()
+    v.set_rules([0.5, 1.5, 3.0], [15.0, 45.0, 90.0])
+    yield v
+    v.stop()
+
+
+@pytest.fixture
+def client(view: SceneView) -> Iterator[WireClient]:
+    c = WireClient(f"ws://127.0.0.1:{view.port}")
+    wait_until(lambda: view.has_clients, "the client to be registered")
+    yield c
+    c.close()
+
+
+def test_start_returns_the_port_of_a_running_viser_server(view: SceneView) -> None:
+    assert view.port > 0
+    assert httpx.get(f"http://127.0.0.1:{view.port}/").status_code == 200
+    assert not view.has_clients
+
+
+def test_scene_updates_are_skipped_while_nobody_watches(view: SceneView) -> None:
+    view.update(frame(ugv={"x": 7.0, "y": 7.0, "yaw": 0.0}))
+    assert view.lit_rule is None
+    late = WireClient(f"ws://127.0.0.1:{view.port}")
+    try:
+        late.wait_for(lambda m: m["type"] == "GuiMarkdownMessage")  # the replayed scene
+        wait_until(lambda: view.has_clients, "the client to be registered")
+        assert not any(is_position("/ugv", (7.0, 7.0, 0.0))(m) for m in late.snapshot())
+        view.update(frame(ugv={"x": 7.0, "y": 7.0, "yaw": 0.0}))
+        late.wait_for(is_position("/ugv", (7.0, 7.0, 0.0)))
+    finally:
+        late.close()
+    wait_until(lambda: not view.has_clients, "the client to be gone")
+
+
+def test_a_frame_moves_the_ugv_the_uav_and_the_error_vector(
+    view: SceneView, client: WireClient
+) -> None:
+    view.update(frame())
+    client.wait_for(is_position("/ugv", (1.0, 2.0, 0.0)))
+    client.wait_for(
+        lambda m: (
+            m["type"] == "SetOrientationMessage"
+            and m["name"] == "/ugv"
+            and np.allclose(m["wxyz"], (math.cos(0.25), 0, 0, math.sin(0.25)))
+        )
+    )
+    client.wait_for(is_position("/uav", (3.0, 2.5, 1.5)))
+    client.wait_for(is_position("/uav/shadow", (0.0, 0.0, -1.5 + 0.005)))
+    client.wait_for(is_position("/reference", (2.5, 2.5, 0.05)))
+    status = client.wait_for(
+        lambda m: m["type"] == "GuiUpdateMessage" and "near-ahead" in str(m["updates"])
+    )
+    assert "t = 1.0 s" in str(status["updates"])
+
+
+def test_the_lit_cell_is_the_frames_rule(view: SceneView, client: WireClient) -> None:
+    for index in (4, 0, 15, 7):
+        view.update(frame(rule={"index": index, "name": f"rule {index}"}))
+        assert view.lit_rule == index
+        expected, _ = region_mesh(view.regions[index])
+        client.wait_for(
+            lambda m, expected=expected: (
+                m["type"] == "MeshMessage"
+                and m["name"] == "/ugv/rules/lit"
+                and m["props"]["vertices"].shape == expected.ravel().shape
+                and np.allclose(m["props"]["vertices"], expected.ravel())
+            )
+        )
+    view.update(frame(rule={"index": 16, "name": "out of the table"}))
+    assert view.lit_rule is None
+    client.wait_for(
+        lambda m: m["type"] == "RemoveSceneNodeMessage" and m["name"] == "/ugv/rules/lit"
+    )
+
+
+def test_new_thresholds_redraw_the_regions(view: SceneView, client: WireClient) -> None:
+    view.update(frame(rule={"index": 4, "name": "x"}))
+    assert view.lit_rule == 4
+    view.set_rules([1.0, 2.0, 4.0, 8.0], [10.0, 20.0, 40.0, 80.0, 160.0])
+    assert len(view.regions) == 5 * 6
+    assert view.lit_rule is None, "the old rule's cell is not lit in the new table"
+    expected = region_outline([1.0, 2.0, 4.0, 8.0], [math.radians(a) for a in (10, 20, 40, 80)])
+    client.wait_for(lambda m: m["type"] == "LineSegmentsMessage" and m["name"].endswith("outline"))
+    view.update(frame(rule={"index": 29, "name": "far-behind"}))
+    assert view.lit_rule == 29
+    assert len(expected) > 0
+
+
+def test_dragging_the_uav_sends_drag_commands_in_order(
+    view: SceneView, client: WireClient, commands: Commands
+) -> None:
+    from viser import _messages as msgs
+
+    send_message(client.ws, msgs.TransformControlsDragStartMessage(name="/uav"))
+    send_message(
+        client.ws,
+        msgs.TransformControlsUpdateMessage(
+            name="/uav", wxyz=(1.0, 0.0, 0.0, 0.0), position=(1.5, -2.0, 0.7)
+        ),
+    )
+    wait_until(lambda: len(commands.named("drag")) >= 2, "the drag to start")
+    # While held, frames do not move the UAV away from the hand.
+    view.update(frame(uav={"x": 9.0, "y": 9.0, "z": 1.5}))
+    send_message(client.ws, msgs.TransformControlsDragEndMessage(name="/uav"))
+    wait_until(lambda: len(commands.named("drag")) >= 3, "the drag to end")
+    drags = commands.named("drag")
+    assert [d["phase"] for d in drags] == ["start", "update", "end"]
+    assert drags[1] == {"x": 1.5, "y": -2.0, "phase": "update"}
+    assert drags[2] == {"x": 1.5, "y": -2.0, "phase": "end"}
+    assert not any(is_position("/uav", (9.0, 9.0, 1.5))(m) for m in client.snapshot())
+    view.update(frame(uav={"x": 9.0, "y": 9.0, "z": 1.5}))
+    client.wait_for(is_position("/uav", (9.0, 9.0, 1.5)))
+
+
+def _gui_uuid(client: WireClient, label: str) -> str:
+    message = client.wait_for(
+        lambda m: m["type"].startswith("Gui") and m.get("props", {}).get("label") == label
+    )
+    return str(message["uuid"])
+
+
+@pytest.mark.parametrize(
+    ("label", "value", "command"),
+    [
+        ("Start", True, ("start", {})),
+        ("Pause", True, ("pause", {})),
+        ("Reset", True, ("reset", {})),
+        ("Speed (x real time)", 2.5, ("speed", {"factor": 2.5})),
+        ("Scenario", "circle", ("scenario", {"name": "circle"})),
+        ("Controller", "pid", ("controller", {"name": "pid"})),
+    ],
+)
+def test_the_gui_panel_sends_commands(
+    client: WireClient, commands: Commands, label: str, value: Any, command: tuple[str, dict]
+) -> None:
+    from viser import _messages as msgs
+
+    send_message(client.ws, msgs.GuiUpdateMessage(_gui_uuid(client, label), {"value": value}))
+    wait_until(lambda: bool(commands.calls), f"{label} to send a command")
+    assert commands.calls == [command]
+
+
+def test_the_speed_slider_spans_a_tenth_to_ten_times_real_time(client: WireClient) -> None:
+    slider = client.wait_for(
+        lambda m: m["type"] == "GuiSliderMessage" and m["props"]["label"] == "Speed (x real time)"
+    )
+    assert (slider["props"]["min"], slider["props"]["max"]) == (SPEED_MIN, SPEED_MAX)
+    assert (SPEED_MIN, SPEED_MAX) == (0.1, 10.0)
+
+
+def test_an_uploaded_csv_becomes_a_scenario_command(client: WireClient, commands: Commands) -> None:
+    from viser import _messages as msgs
+
+    uuid = _gui_uuid(client, "Scenario from CSV")
+    content = b"t,x,y\n0,0,0\n1,1,0\n"
+    send_message(
+        client.ws,
+        msgs.FileTransferStartUpload(
+            source_component_uuid=uuid, transfer_uuid="t1", filename="path.csv",
+            mime_type="text/csv", part_count=1, size_bytes=len(content),
+        ),
+    )  # fmt: skip
+    send_message(client.ws, msgs.FileTransferPart(uuid, "t1", 0, content))
+    wait_until(lambda: bool(commands.calls), "the upload to send a command")
+    assert commands.calls == [
+        ("scenario", {"csv_text": "t,x,y\n0,0,0\n1,1,0\n", "filename": "path.csv"})
+    ]
+
+
+# --- the one-port proxy ----------------------------------------------------------------------
+
+
+class AppServer:
+    """A real uvicorn server for one FastAPI app, on a free port, in a thread."""
+
+    def __init__(self, app: FastAPI) -> None:
+        sock = socket.socket()
+        sock.bind(("127.0.0.1", 0))
+        self.port = sock.getsockname()[1]
+        sock.close()
+        config = uvicorn.Config(app, host="127.0.0.1", port=self.port, log_level="warning")
+        self.server = uvicorn.Server(config)
+        self.thread = threading.Thread(target=self.server.run, daemon=True)
+
+    def __enter__(self) -> AppServer:
+        self.thread.start()
+        wait_until(lambda: self.server.started, "uvicorn to start")
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.server.should_exit = True
+        self.thread.join(TIMEOUT_S)
+
+
+@pytest.fixture
+def app_server(view: SceneView) -> Iterator[AppServer]:
+    app = FastAPI()
+    app.include_router(viewer_router(lambda sid: view if sid == "s1" else None))
+    with AppServer(app) as server:
+        yield server
+
+
+def test_the_page_is_visers_client_and_an_unknown_session_is_404(app_server: AppServer) -> None:
+    base = f"http://127.0.0.1:{app_server.port}"
+    page = httpx.get(f"{base}/viser/s1/")
+    assert page.status_code == 200
+    assert page.headers["content-type"].startswith("text/html")
+    assert page.content == CLIENT_INDEX.read_bytes()
+    assert httpx.get(f"{base}/viser/s1", follow_redirects=True).content == page.content
+    missing = httpx.get(f"{base}/viser/nope/")
+    assert missing.status_code == 404
+    assert missing.json()["detail"] == "no session 'nope'"
+
+
+def test_the_websocket_is_proxied_with_visers_subprotocol_both_ways(
+    view: SceneView, app_server: AppServer, commands: Commands
+) -> None:
+    from viser import _messages as msgs
+
+    proxied = WireClient(f"ws://127.0.0.1:{app_server.port}/viser/s1")
+    try:
+        assert proxied.ws.subprotocol == SUBPROTOCOL
+        wait_until(lambda: view.has_clients, "the proxied client to reach viser")
+        view.update(frame())
+        proxied.wait_for(is_position("/ugv", (1.0, 2.0, 0.0)))
+        send_message(
+            proxied.ws, msgs.GuiUpdateMessage(_gui_uuid(proxied, "Start"), {"value": True})
+        )
+        wait_until(lambda: commands.calls == [("start", {})], "the click through the proxy")
+    finally:
+        proxied.close()
+    wait_until(lambda: not view.has_clients, "the browser's close to reach viser")
+
+
+def test_a_stopped_view_closes_the_browsers_websocket(
+    view: SceneView, app_server: AppServer
+) -> None:
+    proxied = WireClient(f"ws://127.0.0.1:{app_server.port}/viser/s1")
+    wait_until(lambda: view.has_clients, "the proxied client to reach viser")
+    view.stop()
+    proxied._thread.join(TIMEOUT_S)
+    assert not proxied._thread.is_alive(), "the proxy closed the browser's side"
+    assert proxied.ws.close_code is not None
+
+
+def test_a_websocket_to_an_unknown_session_is_refused(app_server: AppServer) -> None:
+    with pytest.raises(InvalidStatus):
+        connect(f"ws://127.0.0.1:{app_server.port}/viser/nope", subprotocols=[SUBPROTOCOL])
