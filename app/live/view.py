@@ -292,7 +292,7 @@ class SceneView:
 
     def _build_scene(self, server: viser.ViserServer) -> None:
         scene, n = server.scene, self._nodes
-        server.initial_camera.position = (-6.0, -8.0, 7.0)
+        server.initial_camera.position = (-2.5, -3.5, 3.0)
         server.initial_camera.look_at = (0.0, 0.0, 0.0)
         scene.add_grid("/grid", width=40.0, height=40.0, cell_size=0.5, section_size=5.0)
 
