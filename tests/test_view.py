@@ -540,3 +540,70 @@ def test_a_stopped_view_closes_the_browsers_websocket(
 def test_a_websocket_to_an_unknown_session_is_refused(app_server: AppServer) -> None:
     with pytest.raises(InvalidStatus):
         connect(f"ws://127.0.0.1:{app_server.port}/viser/nope", subprotocols=[SUBPROTOCOL])
+
+
+def test_the_proxy_does_not_pass_on_requests_for_a_share_tunnel(
+    view: SceneView, app_server: AppServer, commands: Commands, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from viser import _messages as msgs
+
+    shares: list[object] = []
+    monkeypatch.setattr(viser.ViserServer, "request_share_url", lambda *a, **k: shares.append(a))
+    direct = WireClient(f"ws://127.0.0.1:{view.port}")
+    try:
+        send_message(direct.ws, msgs.ShareUrlRequest())
+        wait_until(lambda: bool(shares), "viser itself to act on a share request")
+    finally:
+        direct.close()
+    shares.clear()
+    proxied = WireClient(f"ws://127.0.0.1:{app_server.port}/viser/s1")
+    try:
+        send_message(proxied.ws, msgs.ShareUrlRequest())
+        send_message(
+            proxied.ws, msgs.GuiUpdateMessage(_gui_uuid(proxied, "Reset"), {"value": True})
+        )
+        wait_until(lambda: commands.calls == [("reset", {})], "the click after the request")
+        time.sleep(0.2)  # the share request, had it passed, would run on viser's thread pool
+        assert shares == []
+    finally:
+        proxied.close()
+
+
+def test_settings_changed_elsewhere_show_in_the_panel_without_a_command(
+    view: SceneView, client: WireClient, commands: Commands
+) -> None:
+    view.show_settings(speed=3.0, scenario="lateral", controller="pid")
+    for label, value in (
+        ("Speed (x real time)", 3.0),
+        ("Scenario", "lateral"),
+        ("Controller", "pid"),
+    ):
+        uuid = _gui_uuid(client, label)
+        client.wait_for(
+            lambda m, uuid=uuid, value=value: (
+                m["type"] == "GuiUpdateMessage"
+                and m["uuid"] == uuid
+                and m["updates"] == {"value": value}
+            )
+        )
+    assert commands.calls == []
+
+
+def test_start_and_pause_are_enabled_by_the_frames_state(
+    view: SceneView, client: WireClient
+) -> None:
+    start, pause = _gui_uuid(client, "Start"), _gui_uuid(client, "Pause")
+
+    def disabled(uuid: str, value: bool) -> Callable[[dict[str, Any]], bool]:
+        return lambda m: (
+            m["type"] == "GuiUpdateMessage"
+            and m["uuid"] == uuid
+            and m["updates"].get("disabled") is value
+        )
+
+    view.update(frame(state="running"))
+    client.wait_for(disabled(start, True))  # Pause was enabled from the start
+    view.update(frame(state="paused"))
+    client.wait_for(disabled(start, False))
+    client.wait_for(disabled(pause, True))
+    client.wait_for(lambda m: m["type"] == "GuiUpdateMessage" and "**paused**" in str(m["updates"]))

@@ -195,8 +195,11 @@ class SceneView:
         self._uav_z: float | None = None
         self._trails = {"ugv": _Trail(), "uav": _Trail()}
         self._last_slow_update = -math.inf
+        self._last_state: str | None = None
+        self._shown_state: str | None = None
         self._nodes: dict[str, Any] = {}
         self._gui: dict[str, Any] = {}
+        self._echo = threading.local()  # set while show_settings() moves the GUI itself
 
     # -- lifecycle -------------------------------------------------------------------------
 
@@ -281,12 +284,42 @@ class SceneView:
             self._trails["uav"].add(t, ax, ay, az)
             rule = frame.get("rule") or {}
             self._light(rule.get("index"))
+            state = str(frame.get("state", ""))
+            if state != self._last_state:
+                self._last_state = state
+                self._gui["start"].disabled = state == "running"
+                self._gui["pause"].disabled = state != "running"
             now = time.monotonic()
-            if now - self._last_slow_update >= SLOW_UPDATE_PERIOD_S:
+            # A change of state is shown at once (a paused loop may send no more frames).
+            if now - self._last_slow_update >= SLOW_UPDATE_PERIOD_S or state != self._shown_state:
                 self._last_slow_update = now
+                self._shown_state = state
                 n["ugv_trail"].points = self._trails["ugv"].segments()
                 n["uav_trail"].points = self._trails["uav"].segments()
                 self._gui["status"].content = _status_text(frame)
+
+    def show_settings(
+        self,
+        *,
+        speed: float | None = None,
+        scenario: str | None = None,
+        controller: str | None = None,
+    ) -> None:
+        """Show the session's settings in the GUI panel when they were changed elsewhere (the
+        REST API, another tab); this calls no on_command. A CSV scenario leaves the dropdown."""
+        if self._server is None:
+            return
+        self._echo.active = True
+        try:
+            g = self._gui
+            if speed is not None:
+                g["speed"].value = _speed(speed)
+            if scenario in BUILTIN:
+                g["scenario"].value = scenario
+            if controller in CONTROLLER_NAMES:
+                g["controller"].value = controller
+        finally:
+            self._echo.active = False
 
     # -- drawing ---------------------------------------------------------------------------
 
@@ -431,10 +464,13 @@ class SceneView:
 
     def _build_gui(self, server: viser.ViserServer) -> None:
         gui, g = server.gui, self._gui
+        # viser's share button would open a tunnel through its share service: not from here.
+        gui.configure_theme(show_share_button=False)
         g["status"] = gui.add_markdown("waiting for the simulation")
         with gui.add_folder("Simulation"):
             for name, label in (("start", "Start"), ("pause", "Pause"), ("reset", "Reset")):
-                gui.add_button(label).on_click(self._button_command(name))
+                g[name] = gui.add_button(label)
+                g[name].on_click(self._button_command(name))
             speed = gui.add_slider(
                 "Speed (x real time)",
                 min=SPEED_MIN,
@@ -479,7 +515,8 @@ class SceneView:
         self._command("drag", {"x": x, "y": y, "phase": event.phase})
 
     def _command(self, name: str, args: dict) -> None:
-        self._on_command(name, args)
+        if not getattr(self._echo, "active", False):
+            self._on_command(name, args)
 
 
 def _speed(value: float) -> float:

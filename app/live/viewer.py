@@ -5,6 +5,7 @@ viser package); the client derives its websocket address from the page's, withou
 trailing slash, so WS /viser/{session_id} is proxied to that session's own viser server, with
 the client's `viser-v<version>` subprotocol passed through, frames copied both ways, and
 either side's close passed on to the other. One port is then enough behind a reverse proxy.
+The proxy drops a browser's requests for a viser share tunnel.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from functools import cache
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import msgspec
 import viser
 import websockets
 from fastapi import APIRouter, Response, WebSocket
@@ -101,6 +103,8 @@ async def _pump(downstream: WebSocket, upstream: ClientConnection) -> None:
             if message["type"] == "websocket.disconnect":
                 return int(message.get("code", _NORMAL_CLOSE)), ""
             data = message.get("bytes")
+            if data is not None and _is_share_request(data):
+                continue
             await upstream.send(data if data is not None else message.get("text", ""))
 
     async def viser_to_browser() -> tuple[int, str]:
@@ -131,6 +135,19 @@ async def _pump(downstream: WebSocket, upstream: ClientConnection) -> None:
     elif downstream.application_state != WebSocketState.DISCONNECTED:
         with contextlib.suppress(RuntimeError, WebSocketDisconnect):
             await downstream.close(code=code, reason=reason)
+
+
+_SHARE_MESSAGES = {"ShareUrlRequest", "ShareUrlDisconnect"}
+
+
+def _is_share_request(data: bytes) -> bool:
+    """Whether a browser's message asks viser to open (or close) a share tunnel, which would
+    publish this session through viser's share service: the proxy does not pass those on."""
+    try:
+        message = msgspec.msgpack.decode(data)
+    except msgspec.DecodeError:
+        return False
+    return isinstance(message, dict) and message.get("type") in _SHARE_MESSAGES
 
 
 def _upstream_code(code: int) -> int:
