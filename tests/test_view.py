@@ -259,7 +259,10 @@ def test_the_drawn_cell_under_a_point_is_the_rule_the_knowledge_base_matches(
     containing = [
         r.index
         for r in rule_regions(distances, angles)
-        if r.r_inner_m <= e_l < r.r_outer_m and r.angle_lo_rad <= abs(bearing) < r.angle_hi_rad
+        if r.r_inner_m <= e_l < r.r_outer_m
+        # The last column is closed at pi: |e_a| = 180 degrees is straight behind.
+        and r.angle_lo_rad <= abs(bearing)
+        and (abs(bearing) < r.angle_hi_rad or r.col == len(angles))
     ]
     assert containing == [infer(table, e_l, bearing).rule]
 

@@ -82,11 +82,12 @@ class FakeSimulation:
             yaw = lag + math.pi / 2
             dx, dy = uav[0] - ugv[0], uav[1] - ugv[1]
             e_l, e_a = math.hypot(dx, dy), math.remainder(math.atan2(dy, dx) - yaw, math.tau)
-            rule = next(
+            cells = [
                 r.index
                 for r in self.view.regions
                 if r.r_inner_m <= e_l < r.r_outer_m and r.angle_lo_rad <= abs(e_a) < r.angle_hi_rad
-            )
+            ]
+            rule = cells[0] if cells else 0
             self.view.update(
                 {
                     "type": "frame",

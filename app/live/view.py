@@ -196,7 +196,6 @@ class SceneView:
         self._trails = {"ugv": _Trail(), "uav": _Trail()}
         self._last_slow_update = -math.inf
         self._last_state: str | None = None
-        self._shown_state: str | None = None
         self._nodes: dict[str, Any] = {}
         self._gui: dict[str, Any] = {}
         self._echo = threading.local()  # set while show_settings() moves the GUI itself
@@ -216,10 +215,11 @@ class SceneView:
             return self._server.get_port()
 
     def stop(self) -> None:
+        # Under the lock: an update() in flight finishes first, none starts on a stopped server.
         with self._lock:
             server, self._server = self._server, None
-        if server is not None:
-            server.stop()
+            if server is not None:
+                server.stop()
 
     @property
     def has_clients(self) -> bool:
@@ -259,44 +259,47 @@ class SceneView:
 
     def update(self, frame: dict) -> None:
         """Show one telemetry frame (the live loop's "frame" message); nothing without clients."""
-        server = self._server
-        if server is None or not self.has_clients:
-            return
-        with self._lock, server.atomic():
-            t = float(frame.get("t", 0.0))
-            ugv, uav = frame["ugv"], frame["uav"]
-            ux, uy, yaw = float(ugv["x"]), float(ugv["y"]), float(ugv["yaw"])
-            ax, ay, az = float(uav["x"]), float(uav["y"]), float(uav.get("z", 0.0))
-            n = self._nodes
-            n["ugv"].position = (ux, uy, 0.0)
-            n["ugv"].wxyz = _yaw_wxyz(yaw)
-            if not self._dragging:
-                n["uav"].position = (ax, ay, az)
-            if az != self._uav_z:
-                self._uav_z = az
-                n["uav_drop"].points = np.array([[[0, 0, 0], [0, 0, -az]]], np.float32)
-                n["uav_shadow"].position = (0.0, 0.0, -az + _GROUND_Z)
-            ref = frame.get("reference") or {"x": ax, "y": ay}
-            rx, ry = float(ref["x"]), float(ref["y"])
-            n["reference"].position = (rx, ry, 0.05)
-            n["error"].points = np.array([[[ux, uy, 0.05], [rx, ry, 0.05]]], np.float32)
-            self._trails["ugv"].add(t, ux, uy, 0.02)
-            self._trails["uav"].add(t, ax, ay, az)
-            rule = frame.get("rule") or {}
-            self._light(rule.get("index"))
-            state = str(frame.get("state", ""))
-            if state != self._last_state:
-                self._last_state = state
-                self._gui["start"].disabled = state == "running"
-                self._gui["pause"].disabled = state != "running"
-            now = time.monotonic()
-            # A change of state is shown at once (a paused loop may send no more frames).
-            if now - self._last_slow_update >= SLOW_UPDATE_PERIOD_S or state != self._shown_state:
-                self._last_slow_update = now
-                self._shown_state = state
-                n["ugv_trail"].points = self._trails["ugv"].segments()
-                n["uav_trail"].points = self._trails["uav"].segments()
-                self._gui["status"].content = _status_text(frame)
+        with self._lock:
+            server = self._server
+            if server is None or not server.get_clients():
+                return
+            with server.atomic():
+                self._show(frame)
+
+    def _show(self, frame: dict) -> None:
+        t = float(frame.get("t", 0.0))
+        ugv, uav = frame["ugv"], frame["uav"]
+        ux, uy, yaw = float(ugv["x"]), float(ugv["y"]), float(ugv["yaw"])
+        ax, ay, az = float(uav["x"]), float(uav["y"]), float(uav.get("z", 0.0))
+        n = self._nodes
+        n["ugv"].position = (ux, uy, 0.0)
+        n["ugv"].wxyz = _yaw_wxyz(yaw)
+        if not self._dragging:
+            n["uav"].position = (ax, ay, az)
+        if az != self._uav_z:
+            self._uav_z = az
+            n["uav_drop"].points = np.array([[[0, 0, 0], [0, 0, -az]]], np.float32)
+            n["uav_shadow"].position = (0.0, 0.0, -az + _GROUND_Z)
+        ref = frame.get("reference") or {"x": ax, "y": ay}
+        rx, ry = float(ref["x"]), float(ref["y"])
+        n["reference"].position = (rx, ry, 0.05)
+        n["error"].points = np.array([[[ux, uy, 0.05], [rx, ry, 0.05]]], np.float32)
+        self._trails["ugv"].add(t, ux, uy, 0.02)
+        self._trails["uav"].add(t, ax, ay, az)
+        rule = frame.get("rule") or {}
+        self._light(rule.get("index"))
+        state = str(frame.get("state", ""))
+        state_changed, self._last_state = state != self._last_state, state
+        if state_changed:
+            self._gui["start"].disabled = state == "running"
+            self._gui["pause"].disabled = state != "running"
+        now = time.monotonic()
+        # A change of state is shown at once (a paused loop may send no more frames).
+        if state_changed or now - self._last_slow_update >= SLOW_UPDATE_PERIOD_S:
+            self._last_slow_update = now
+            n["ugv_trail"].points = self._trails["ugv"].segments()
+            n["uav_trail"].points = self._trails["uav"].segments()
+            self._gui["status"].content = _status_text(frame)
 
     def show_settings(
         self,
