@@ -105,8 +105,9 @@ class FakeSimulation:
 
 
 @pytest.fixture
-def served_view() -> Iterator[tuple[str, SceneView]]:
-    view = SceneView("s1", lambda name, args: None)
+def served_view() -> Iterator[tuple[str, SceneView, list[tuple[str, dict]]]]:
+    commands: list[tuple[str, dict]] = []
+    view = SceneView("s1", lambda name, args: commands.append((name, args)))
     view.start()
     view.set_rules([0.5, 1.5, 3.0], [15.0, 45.0, 90.0])
     app = FastAPI()
@@ -120,7 +121,7 @@ def served_view() -> Iterator[tuple[str, SceneView]]:
         assert time.monotonic() < deadline, "uvicorn did not start"
         time.sleep(0.02)
     try:
-        yield f"http://127.0.0.1:{port}", view
+        yield f"http://127.0.0.1:{port}", view, commands
     finally:
         server.should_exit = True
         thread.join(10)
@@ -128,12 +129,12 @@ def served_view() -> Iterator[tuple[str, SceneView]]:
 
 
 def test_the_viewer_loads_in_headless_chromium_renders_and_follows_the_simulation(
-    served_view: tuple[str, SceneView],
+    served_view: tuple[str, SceneView, list[tuple[str, dict]]],
 ) -> None:
     playwright_api = pytest.importorskip("playwright.sync_api")
     from PIL import Image
 
-    base, view = served_view
+    base, view, commands = served_view
     requests: list[str] = []
     with (
         tempfile.TemporaryDirectory() as profile,
@@ -173,6 +174,13 @@ def test_the_viewer_loads_in_headless_chromium_renders_and_follows_the_simulatio
                 ".map(c => [c.width, c.height]).sort((a, b) => b[0] * b[1] - a[0] * a[1])[0]"
             )
             assert width > 500 and height > 300
+            # A click in the panel comes back through the proxy as a command.
+            page.get_by_role("button", name="Reset").click()
+            deadline = time.monotonic() + 10
+            while ("reset", {}) not in commands:
+                assert time.monotonic() < deadline, f"no reset command, got {commands}"
+                page.wait_for_timeout(50)
+
             # Software rendering is announced by a toast: close it, the screenshot shows the scene.
             close = page.locator(".mantine-Notification-closeButton")
             if close.count():
