@@ -610,3 +610,17 @@ def test_start_and_pause_are_enabled_by_the_frames_state(
     client.wait_for(disabled(start, False))
     client.wait_for(disabled(pause, True))
     client.wait_for(lambda m: m["type"] == "GuiUpdateMessage" and "**paused**" in str(m["updates"]))
+
+
+def test_a_restarted_view_serves_its_scene_again(view: SceneView) -> None:
+    view.stop()
+    view.stop()  # stopping twice is harmless
+    view.update(frame())  # and a frame for a stopped view is dropped
+    assert view.start() == view.port
+    again = WireClient(f"ws://127.0.0.1:{view.port}")
+    try:
+        wait_until(lambda: view.has_clients, "the client to be registered")
+        view.update(frame(uav={"x": 3.0, "y": 2.5, "z": 1.5}))
+        again.wait_for(is_position("/uav/shadow", (0.0, 0.0, -1.5 + 0.005)))
+    finally:
+        again.close()

@@ -206,6 +206,9 @@ class SceneView:
         """Start this session's viser server on a free port of `host`; returns the port."""
         with self._lock:
             if self._server is None:
+                # A restarted view draws everything anew on its new server.
+                self._uav_z, self._last_state, self._dragging = None, None, False
+                self._last_slow_update = -math.inf
                 self._server = viser.ViserServer(
                     host=self._host, port=0, label=f"session {self.session_id}", verbose=False
                 )
@@ -223,7 +226,8 @@ class SceneView:
 
     @property
     def has_clients(self) -> bool:
-        """Whether a browser is connected to this session's scene."""
+        """Whether a browser is connected to this session's scene (viser counts one from its
+        first camera report, a moment after its websocket opens)."""
         server = self._server
         return server is not None and len(server.get_clients()) > 0
 
