@@ -57,6 +57,8 @@ def test_a_live_session_gives_the_trajectory_of_expertpid_run(
     expected = np.column_stack([batch.trace.columns[f] for f in L.REC_FIELDS])
     assert np.array_equal(rows[:, : L.N_REC], expected)  # bit for bit
     assert manager.pool.metrics_of(s.slot) == batch.metrics
+    as_json = {k: v for k, v in batch.metrics.to_dict().items()}
+    assert manager.metrics_of(s) == as_json  # what frames carry: Metrics.to_dict()
 
     trace = tmp_path / "trace.csv"
     assert main(["run", *argv, "--trace", str(trace)]) == 0

@@ -17,10 +17,11 @@ from sim import layout as L
 from sim.engine import write_rows
 
 CHUNK_ROWS = 1024
-# Columns kept beside each record: which rule names were in force, and the UAV's position.
+# Columns kept beside each record: which rule names were in force, the formation offset in
+# force (UAV = reference - offset) and the UAV's altitude.
 X_NAMES = L.N_REC
-X_UAV_X = L.N_REC + 1
-X_UAV_Y = L.N_REC + 2
+X_OFF_X = L.N_REC + 1
+X_OFF_Y = L.N_REC + 2
 X_UAV_Z = L.N_REC + 3
 N_LOG = L.N_REC + 4
 
@@ -48,20 +49,22 @@ class RunLog:
             self.names.append(names)
         return len(self.names) - 1
 
-    def append(self, rec: np.ndarray, names: int, uav: np.ndarray) -> None:
-        """rec [n, N_REC] records; uav [n, 3] the UAV's x, y, z [m]."""
+    def append(
+        self, rec: np.ndarray, names: int, offset: tuple[float, float], uav_z: float | np.ndarray
+    ) -> None:
+        """rec [n, N_REC] records; the formation offset [m] and the UAV's altitude [m] (one
+        value, or one per row) they were recorded with."""
         n = len(rec)
         i = 0
         while i < n:
             if self._fill == CHUNK_ROWS:
                 self._chunks.append(np.empty((CHUNK_ROWS, N_LOG)))
                 self._fill = 0
-            chunk = self._chunks[-1]
             take = min(n - i, CHUNK_ROWS - self._fill)
-            rows = chunk[self._fill : self._fill + take]
+            rows = self._chunks[-1][self._fill : self._fill + take]
             rows[:, : L.N_REC] = rec[i : i + take]
-            rows[:, X_NAMES] = names
-            rows[:, X_UAV_X : X_UAV_Z + 1] = uav[i : i + take]
+            rows[:, X_NAMES : X_OFF_Y + 1] = (names, *offset)
+            rows[:, X_UAV_Z] = uav_z[i : i + take] if isinstance(uav_z, np.ndarray) else uav_z
             self._fill += take
             self._total += take
             i += take
@@ -185,7 +188,10 @@ def write_mcap(
         c = L.R_CUBIC0
         messages = {
             "/ugv/pose": {"t": t, "x": r[L.R_X], "y": r[L.R_Y], "yaw": r[L.R_YAW]},
-            "/uav/pose": {"t": t, "x": r[X_UAV_X], "y": r[X_UAV_Y], "z": r[X_UAV_Z]},
+            "/uav/pose": {
+                "t": t, "x": r[L.R_TX] - r[X_OFF_X], "y": r[L.R_TY] - r[X_OFF_Y],
+                "z": r[X_UAV_Z],
+            },
             "/errors": {
                 "t": t, "e_l": r[L.R_EL], "e_a": r[L.R_EA], "cross_track": r[L.R_CROSS],
                 "along_track": r[L.R_ALONG], "reference": {"x": r[L.R_TX], "y": r[L.R_TY]},

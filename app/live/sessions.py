@@ -28,7 +28,7 @@ from app.options import RunOptions
 from sim import layout as L
 from sim.engine import Case, Pool
 from sim.expert import RuleTable, infer, wrap_angle
-from sim.metrics import finalize
+from sim.metrics import METRIC_COLUMNS, finalize_array
 from sim.scenarios import build_case
 from sim.target import (
     BUILTIN,
@@ -149,6 +149,24 @@ def _finite(value: Any) -> Any:
     if isinstance(value, dict):
         return {k: _finite(v) for k, v in value.items()}
     return value
+
+
+_METRIC_KEYS = [
+    (name.rsplit("_", 1)[0], name.rsplit("_", 1)[1]) if "jump" in name else (name, None)
+    for name in METRIC_COLUMNS
+]
+
+
+def metrics_dict(values: list[float]) -> dict[str, Any]:
+    """A row of sim.metrics.finalize_array as Metrics.to_dict() gives it; NaN as None."""
+    out: dict[str, Any] = {}
+    for (key, sub), v in zip(_METRIC_KEYS, values, strict=True):
+        value: Any = None if v != v else (int(v) if key == "rule_switches" else v)
+        if sub is None:
+            out[key] = value
+        else:
+            out.setdefault(key, {})[sub] = value
+    return out
 
 
 def build_frame(
@@ -531,9 +549,18 @@ class SessionManager:
                 "kb_id": s.kb.kb_id, "kb_version": s.kb.version}  # fmt: skip
 
     def metrics_of(self, s: Session) -> dict[str, Any]:
-        if self.pool.state[s.slot, L.S_N] < 1:
-            return {}
-        out: dict[str, Any] = _finite(finalize(self.pool.state[s.slot], self.dt_s).to_dict())
+        """The session's running metrics (Metrics.to_dict(), None for what is not defined
+        yet); {} before its first period."""
+        return self._metrics([s])[0]
+
+    def _metrics(self, sessions: list[Session]) -> list[dict[str, Any]]:
+        """Running metrics of many sessions at once (one array computation)."""
+        out: list[dict[str, Any]] = [{} for _ in sessions]
+        ran = [i for i, s in enumerate(sessions) if self.pool.state[s.slot, L.S_N] >= 1]
+        if ran:
+            rows = self.pool.state[[sessions[i].slot for i in ran]]
+            for i, values in zip(ran, finalize_array(rows, self.dt_s).tolist(), strict=True):
+                out[i] = metrics_dict(values)
         return out
 
     def _uav_z(self, s: Session, t: float) -> float:
@@ -571,12 +598,14 @@ class SessionManager:
             row[L.R_CUBIC0 : L.R_CUBIC0 + 8] = (*inf.distance_cubic, *inf.angle_cubic)
         return row
 
-    def _frame(self, s: Session) -> dict[str, Any]:
+    def _frame(self, s: Session, metrics: dict[str, Any] | None = None) -> dict[str, Any]:
         row = s.last_row if s.last_row is not None else self._rest_row(s)
         t = float(row[L.R_T])
         self.frames_built += 1
+        if metrics is None:
+            metrics = self.metrics_of(s)
         return build_frame(s.id, row, self._uav_z(s, t), s.case.formation_offset_m,
-                           s.rule_names, self.metrics_of(s), s.state)  # fmt: skip
+                           s.rule_names, metrics, s.state)  # fmt: skip
 
     def frame(self, session_id: str) -> dict[str, Any]:
         with self.lock:
@@ -610,59 +639,77 @@ class SessionManager:
             if running:
                 todo = self.pool.todo(steps)
                 rec = self.pool.advance(steps, record=True)
+                assert rec is not None
+                # One check for all: a pose that is not finite stops its session.
+                pose = rec[:, :, L.R_X : L.R_YAW + 1]
+                valid = np.arange(rec.shape[1]) < todo[:, None]
+                diverged = ~np.all(np.isfinite(pose).all(axis=2) | ~valid, axis=1)
                 for s in running:
                     n = int(todo[s.slot])
                     if n > 0:
-                        assert rec is not None
                         try:
+                            if diverged[s.slot]:
+                                raise FloatingPointError(
+                                    "the simulation diverged (a pose is not finite)"
+                                )
                             self._take(s, rec[s.slot, :n])
                         except Exception as exc:
                             self._fail(s, exc)
                     if s.state == "running" and self.pool.done(s.slot):
                         self._pause(s, reason="duration reached")
+            to_views: list[tuple[Any, dict[str, Any]]] = []
             self._frame_owed += self.telemetry_hz * self.dt_s
             if self._frame_owed >= 1.0:
                 self._frame_owed = min(self._frame_owed - 1.0, 1.0)
-                for s in self.sessions.values():
-                    if s.dirty or (s.state == "running" and s.last_row is not None):
-                        self._send_frame(s)
+                self._frames(to_views)
             out, self._outbox = self._outbox, []
         if out and self.publish is not None:
             self.publish(out)
-
-    def _send_frame(self, s: Session) -> None:
-        view = s.view
-        to_view = view is not None and getattr(view, "has_clients", False)
-        if s.watchers <= 0 and not to_view:
-            return
-        s.dirty = False
-        frame = self._frame(s)
-        if s.watchers > 0:
-            self._outbox.append((s.id, frame_text(frame)))
-        if to_view:
+        # Outside the lock: a 3D view drawing its scene does not hold up REST or the next tick.
+        for view, frame in to_views:
             try:
                 view.update(frame)
             except Exception:
-                log.exception("the 3D view of session %s failed to update", s.id)
+                log.exception("the 3D view of session %s failed to update", frame["session"])
+
+    def _frames(self, to_views: list[tuple[Any, dict[str, Any]]]) -> None:
+        """This tick's frames, for the sessions someone watches that moved or changed."""
+        due = []
+        for s in self.sessions.values():
+            if not (s.dirty or (s.state == "running" and s.last_row is not None)):
+                continue
+            view = s.view
+            to_view = view is not None and getattr(view, "has_clients", False)
+            if s.watchers > 0 or to_view:
+                due.append((s, view if to_view else None))
+        if not due:
+            return
+        for (s, view), metrics in zip(due, self._metrics([s for s, _ in due]), strict=True):
+            s.dirty = False
+            frame = self._frame(s, metrics)
+            if s.watchers > 0:
+                self._outbox.append((s.id, frame_text(frame)))
+            if view is not None:
+                to_views.append((view, frame))
 
     def _take(self, s: Session, rows: np.ndarray) -> None:
-        """A session's new records: checked, logged, and its rule switches announced."""
-        if not np.isfinite(rows[:, L.R_X : L.R_YAW + 1]).all():
-            raise FloatingPointError("the simulation diverged (a pose is not finite)")
-        off = s.case.formation_offset_m
-        uav = np.empty((len(rows), 3))
-        uav[:, 0] = rows[:, L.R_TX] - off[0]
-        uav[:, 1] = rows[:, L.R_TY] - off[1]
+        """A session's new records (checked finite by the tick): logged, and its rule
+        switches announced."""
         tgt = s.case.target
         if tgt.kind == TGT_TABLE and tgt.table is not None:
-            uav[:, 2] = np.interp(rows[:, L.R_T], tgt.table[:, 0], tgt.table[:, 3])
+            z: float | np.ndarray = np.interp(rows[:, L.R_T], tgt.table[:, 0], tgt.table[:, 3])
         else:
-            uav[:, 2] = UAV_ALTITUDE_M
+            z = UAV_ALTITUDE_M
         names = s.rule_names
-        s.log.append(rows, s.log.names_index(names), uav)
-        rule = rows[:, L.R_RULE]
+        s.log.append(rows, s.log.names_index(names), s.case.formation_offset_m, z)
         prev = s.last_row
-        switched = (prev is not None and prev[L.R_RULE] != rule[0]) or np.any(rule[1:] != rule[:-1])
+        if len(rows) == 1:
+            switched = prev is not None and prev[L.R_RULE] != rows[0, L.R_RULE]
+        else:
+            rule = rows[:, L.R_RULE]
+            switched = (prev is not None and prev[L.R_RULE] != rule[0]) or bool(
+                np.any(rule[1:] != rule[:-1])
+            )
         if switched and s.watchers > 0:
             full = rows if prev is None else np.vstack([prev, rows])
             r = full[:, L.R_RULE]
