@@ -83,6 +83,7 @@ class Server:
             "/api/live/stats", params={"window_s": seconds}
         ).json()
         stats["cpu_cores"] = (cpu1 - cpu0) / (t1 - t0)
+        stats["load_average_1min"] = os.getloadavg()[0]
         return stats
 
     def stop(self) -> None:
@@ -141,6 +142,7 @@ def telemetry(server: Server, seconds: float, rate_hz: float) -> dict[str, Any]:
             "max": float(lats.max()) * 1e3,
         },
         "server_cpu_cores": out["cpu_cores"],
+        "load_average_1min": os.getloadavg()[0],
     }
 
 
@@ -169,7 +171,8 @@ def main(argv: list[str] | None = None) -> int:
                         print(f"{1 / dt:5.0f} Hz {n:3d} sessions: lateness p50 {la['p50']:.3f} "
                               f"p99 {la['p99']:.3f} max {la['max']:.3f} ms; tick p99 "
                               f"{st['duration_ms']['p99']:.3f} ms; missed {st['missed']}; "
-                              f"cpu {st['cpu_cores']:.3f} cores", flush=True)  # fmt: skip
+                              f"cpu {st['cpu_cores']:.3f} cores; machine load "
+                              f"{st['load_average_1min']:.1f}", flush=True)  # fmt: skip
                 if dt == 0.02 and max(counts) == len(server.sessions):
                     t = telemetry(server, args.telemetry_seconds, 30.0)
                     report["telemetry"] = t
@@ -179,7 +182,8 @@ def main(argv: list[str] | None = None) -> int:
                               f"{t['frames_expected']} frames ({t['delivered_pct']:.2f} %), "
                               f"latency p50 {t['latency_ms']['p50']:.2f} p99 "
                               f"{t['latency_ms']['p99']:.2f} max {t['latency_ms']['max']:.2f} "
-                              f"ms; server cpu {t['server_cpu_cores']:.3f} cores",
+                              f"ms; server cpu {t['server_cpu_cores']:.3f} cores; machine load "
+                              f"{t['load_average_1min']:.1f}",
                               flush=True)  # fmt: skip
             finally:
                 server.stop()

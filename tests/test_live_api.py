@@ -329,3 +329,9 @@ def test_the_cap_answers_429_with_retry_after(tmp_path: Path) -> None:
         r = c.post("/api/sessions", json={})
         assert r.status_code == 429 and 1 <= int(r.headers["retry-after"]) <= 30
         assert r.json()["problems"]
+
+
+def test_nothing_sent_above_stopped_the_loop(server: LiveServer, http: httpx.Client) -> None:
+    loop = server.app.state.loop
+    stats = http.get("/api/live/stats").json()
+    assert loop.running and stats["errors"] == 0 and stats["ticks"] > 100

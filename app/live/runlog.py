@@ -28,7 +28,7 @@ N_LOG = L.N_REC + 4
 
 class RunLog:
     """Rows of records (sim.layout.REC_FIELDS) plus the UAV's pose and the rule names in force,
-    in chunks; only the last max_rows are kept (memory: max_rows + one chunk)."""
+    in chunks; only the last max_rows are kept (memory: at most max_rows + two chunks)."""
 
     def __init__(self, max_rows: int) -> None:
         if max_rows < 1:
