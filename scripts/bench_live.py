@@ -41,13 +41,14 @@ def _free_port() -> int:
 
 
 class Server:
-    def __init__(self, dt_s: float, data: Path) -> None:
+    def __init__(self, dt_s: float, data: Path, nice: int = 0) -> None:
         self.port = _free_port()
         env = {k: v for k, v in os.environ.items() if not k.startswith("EXPERTPID_")}
         env.update(
             EXPERTPID_LIVE_DT_S=str(dt_s), EXPERTPID_MAX_SESSIONS="64",
             EXPERTPID_SCENE_VIEW="false", EXPERTPID_SESSION_IDLE_S="3600",
             EXPERTPID_LOG_LEVEL="warning", EXPERTPID_DB_URL=f"sqlite:///{data / 'bench.db'}",
+            EXPERTPID_LIVE_NICE=str(nice),
         )  # fmt: skip
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "app.cli", "serve", "--port", str(self.port)], env=env
@@ -152,13 +153,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--periods", default="0.02,0.01", help="control periods [s]")
     p.add_argument("--window", type=float, default=10.0, help="seconds measured per point")
     p.add_argument("--telemetry-seconds", type=float, default=20.0)
+    p.add_argument("--nice", type=int, default=0, help="the server's EXPERTPID_LIVE_NICE")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
     counts = [int(v) for v in args.sessions.split(",")]
     report: dict[str, Any] = {"ticks": [], "telemetry": None}
     with tempfile.TemporaryDirectory(prefix="bench-live-") as tmp:
         for dt in (float(v) for v in args.periods.split(",")):
-            server = Server(dt, Path(tmp))
+            server = Server(dt, Path(tmp), args.nice)
             try:
                 for n in counts:
                     server.grow(n)
