@@ -106,7 +106,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
             hub = TelemetryHub(asyncio.get_running_loop(), settings.telemetry_stall_s, on_watchers)
             manager.publish = hub.publish
-            loop = TickLoop(settings.live_dt_s, manager.tick, nice=settings.live_nice)
+            loop = TickLoop(settings.live_dt_s, manager.tick)
             # A thread waking for its tick waits for the GIL up to the switch interval (5 ms
             # by default) while another thread runs Python: keep it a small share of a period.
             sys.setswitchinterval(min(sys.getswitchinterval(), settings.live_dt_s / 20))

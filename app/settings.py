@@ -76,13 +76,6 @@ class Settings(BaseSettings):
     live_dt_s: float = Field(
         0.02, ge=0.001, le=0.1, description="control period of the live loop [s] (50 Hz)"
     )
-    live_nice: int = Field(
-        0,
-        ge=-20,
-        le=19,
-        description="nice value of the live loop's thread (below 0: ahead of other work on "
-        "the machine; needs the privilege to raise priority; 0: unchanged)",
-    )
     max_sessions: int = Field(
         64, ge=1, le=10_000, description="live sessions at once; beyond: 429 with Retry-After"
     )

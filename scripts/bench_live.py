@@ -41,14 +41,13 @@ def _free_port() -> int:
 
 
 class Server:
-    def __init__(self, dt_s: float, data: Path, nice: int = 0) -> None:
+    def __init__(self, dt_s: float, data: Path) -> None:
         self.port = _free_port()
         env = {k: v for k, v in os.environ.items() if not k.startswith("EXPERTPID_")}
         env.update(
             EXPERTPID_LIVE_DT_S=str(dt_s), EXPERTPID_MAX_SESSIONS="64",
             EXPERTPID_SCENE_VIEW="false", EXPERTPID_SESSION_IDLE_S="3600",
             EXPERTPID_LOG_LEVEL="warning", EXPERTPID_DB_URL=f"sqlite:///{data / 'bench.db'}",
-            EXPERTPID_LIVE_NICE=str(nice),
         )  # fmt: skip
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "app.cli", "serve", "--port", str(self.port)], env=env
@@ -125,7 +124,9 @@ def telemetry(server: Server, seconds: float, rate_hz: float) -> dict[str, Any]:
         cpu = (_cpu_s(server.proc.pid) - cpu0) / (time.time() - start)
         return {"start": start, "until": until, "cpu_cores": cpu}
 
+    before = server.http.get("/api/live/stats").json()
     out = asyncio.run(run())
+    after = server.http.get("/api/live/stats").json()
     at = np.array(got)
     lats = np.array(lat)[(at >= out["start"]) & (at < out["until"])]
     delivered = len(lats)
@@ -144,6 +145,11 @@ def telemetry(server: Server, seconds: float, rate_hz: float) -> dict[str, Any]:
         },
         "server_cpu_cores": out["cpu_cores"],
         "load_average_1min": os.getloadavg()[0],
+        # why frames are missing: ticks the loop missed, frames the server dropped for slow
+        # clients (around the whole run, connecting included)
+        "ticks_missed": after["missed"] - before["missed"],
+        "frames_dropped": after["telemetry"]["frames_dropped"]
+        - before["telemetry"]["frames_dropped"],
     }
 
 
@@ -153,14 +159,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--periods", default="0.02,0.01", help="control periods [s]")
     p.add_argument("--window", type=float, default=10.0, help="seconds measured per point")
     p.add_argument("--telemetry-seconds", type=float, default=20.0)
-    p.add_argument("--nice", type=int, default=0, help="the server's EXPERTPID_LIVE_NICE")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
     counts = [int(v) for v in args.sessions.split(",")]
     report: dict[str, Any] = {"ticks": [], "telemetry": None}
     with tempfile.TemporaryDirectory(prefix="bench-live-") as tmp:
         for dt in (float(v) for v in args.periods.split(",")):
-            server = Server(dt, Path(tmp), args.nice)
+            server = Server(dt, Path(tmp))
             try:
                 for n in counts:
                     server.grow(n)
@@ -185,7 +190,8 @@ def main(argv: list[str] | None = None) -> int:
                               f"latency p50 {t['latency_ms']['p50']:.2f} p99 "
                               f"{t['latency_ms']['p99']:.2f} max {t['latency_ms']['max']:.2f} "
                               f"ms; server cpu {t['server_cpu_cores']:.3f} cores; machine load "
-                              f"{t['load_average_1min']:.1f}",
+                              f"{t['load_average_1min']:.1f}; ticks missed {t['ticks_missed']}, "
+                              f"frames dropped for slow clients {t['frames_dropped']}",
                               flush=True)  # fmt: skip
             finally:
                 server.stop()

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 import threading
 import time
 from collections.abc import Callable
@@ -59,7 +58,6 @@ class TickLoop:
         tick: Callable[[int], None],
         clock: Callable[[], float] = time.monotonic,
         sleep: Callable[[float], None] = time.sleep,
-        nice: int = 0,
     ) -> None:
         if not (math.isfinite(period_s) and period_s > 0):
             raise ValueError("the loop's period must be > 0")
@@ -67,7 +65,6 @@ class TickLoop:
         self._tick = tick
         self._clock = clock
         self._sleep = sleep
-        self.nice = nice
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.ticks = 0
@@ -84,7 +81,7 @@ class TickLoop:
         if self._thread is not None:
             raise RuntimeError("the loop is already running")
         self._stop.clear()
-        self._thread = threading.Thread(target=self._run_thread, name="expertpid-live", daemon=True)
+        self._thread = threading.Thread(target=self.run, name="expertpid-live", daemon=True)
         self._thread.start()
 
     def stop(self, timeout_s: float = 5.0) -> None:
@@ -96,16 +93,6 @@ class TickLoop:
     @property
     def running(self) -> bool:
         return self._thread is not None and self._thread.is_alive()
-
-    def _run_thread(self) -> None:
-        if self.nice:
-            # Linux: a thread's own nice value (its id names it); lowering it needs privileges.
-            try:
-                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), self.nice)
-            except OSError as exc:
-                log.warning("the live loop keeps its priority (nice %d refused: %s)", self.nice,
-                            exc.strerror)  # fmt: skip
-        self.run()
 
     def run(self, max_ticks: int | None = None) -> None:
         """The loop's body (the thread's target; tests call it directly with max_ticks)."""
