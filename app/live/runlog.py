@@ -10,6 +10,7 @@ import json
 from collections.abc import Sequence
 from typing import Any
 
+import msgspec
 import numpy as np
 from mcap.writer import Writer
 
@@ -178,6 +179,7 @@ def write_mcap(
             name=schema_name, encoding="jsonschema", data=json.dumps(schema).encode()
         )
         ids[topic] = w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+    encode = msgspec.json.Encoder().encode
     prev: np.ndarray | None = None
     for row in rows:
         t = float(row[L.R_T])
@@ -219,7 +221,7 @@ def write_mcap(
                 },
             }
         for topic, msg in messages.items():
-            w.add_message(ids[topic], log_time=ns, publish_time=ns, data=json.dumps(msg).encode())
+            w.add_message(ids[topic], log_time=ns, publish_time=ns, data=encode(msg))
         prev = row
     for name, data in metadata.items():
         w.add_metadata(name, data)

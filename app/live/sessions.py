@@ -21,6 +21,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
+import msgspec
 import numpy as np
 
 from app.live.runlog import RunLog
@@ -215,9 +216,13 @@ def build_frame(
     }
 
 
+_ENCODER = msgspec.json.Encoder()
+
+
 def frame_text(obj: dict[str, Any]) -> str:
-    """A frame or an event as the websocket sends it (compact JSON)."""
-    return json.dumps(obj, separators=(",", ":"))
+    """A frame or an event as the websocket sends it: compact JSON (msgspec: some 10x faster
+    than the json module, and NaN would be null)."""
+    return _ENCODER.encode(obj).decode()
 
 
 class SessionManager:
