@@ -257,6 +257,7 @@ class SessionManager:
         self.lock = threading.RLock()
         self._commands: deque[tuple[str, str, dict[str, Any]]] = deque()
         self._outbox: Outgoing = []
+        self._views_to_stop: list[Any] = []
         self._frame_owed = 0.0
         self._next_expiry = 0.0
         self._steps = np.zeros(self.pool.capacity, dtype=np.int64)
@@ -337,16 +338,27 @@ class SessionManager:
         with self.lock:
             s = self._session(session_id)
             self._remove(s)
+        self._stop_views()
 
     def _remove(self, s: Session) -> None:
         self.pool.remove(s.slot)
         del self.sessions[s.id]
         self._outbox.append((s.id, None))
         if s.view is not None:
+            self._views_to_stop.append(s.view)
+
+    def _stop_views(self) -> None:
+        """Stop the views of removed sessions, outside the lock (a viser server takes a
+        moment to stop)."""
+        if not self._views_to_stop:
+            return
+        with self.lock:
+            views, self._views_to_stop = self._views_to_stop, []
+        for view in views:
             try:
-                s.view.stop()
+                view.stop()
             except Exception:
-                log.exception("stopping the 3D view of session %s", s.id)
+                log.exception("stopping the 3D view of session %s", view.session_id)
 
     def _event(self, s: Session, kind: str, **details: Any) -> None:
         t = s.last_row[L.R_T] if s.last_row is not None else self.pool.time_s(s.slot)
@@ -670,6 +682,7 @@ class SessionManager:
             out, self._outbox = self._outbox, []
         if out and self.publish is not None:
             self.publish(out)
+        self._stop_views()
         # Outside the lock: a 3D view drawing its scene does not hold up REST or the next tick.
         for view, frame in to_views:
             try:
@@ -753,5 +766,6 @@ class SessionManager:
             for s in list(self.sessions.values()):
                 self._remove(s)
             out, self._outbox = self._outbox, []
+        self._stop_views()
         if out and self.publish is not None:
             self.publish(out)
