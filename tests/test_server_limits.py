@@ -94,9 +94,9 @@ def test_huge_bodies_get_a_short_answer_in_bounded_memory_and_health_keeps_answe
             problems = r.json()["problems"]
             assert len(problems) <= MAX_PROBLEMS + 1
         assert any("more problems not listed" in r.text for r in answers)
-        assert max(latencies) < 1.0, sorted(latencies)[-5:]
+        assert max(latencies) < 2.0, sorted(latencies)[-5:]  # 16-25 s when validated on the loop
         grown_mb = peak_rss_mb(server) - before_mb
-        assert grown_mb < 300, grown_mb
+        assert grown_mb < 150, grown_mb  # 700 MB and more when every cell was validated
         assert [i["id"] for i in c.get("/api/kbs").json()["items"]] == ["default"]
         print(
             f"\n{len(answers)} huge bodies refused; health: median "
@@ -229,3 +229,16 @@ def test_when_every_connection_is_busy_a_new_one_gets_503(
     assert httpx.get(server.base_url + "/api/health").status_code == 200
     server.stop()
     assert "".join(server.log).count("all busy: refused a new one with 503") == 1
+
+
+def test_the_connection_bound_stays_below_the_open_file_limit(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import resource
+
+    from app.server import FILES_IN_RESERVE, connection_bound
+    from app.settings import Settings
+
+    monkeypatch.setattr(resource, "getrlimit", lambda _which: (1024, 4096))
+    assert connection_bound(Settings(max_connections=5000)) == 1024 - FILES_IN_RESERVE
+    assert connection_bound(Settings(max_connections=100)) == 100
