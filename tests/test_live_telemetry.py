@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 from live_support import FakeClock, LiveServer
+from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
 import kb
@@ -96,3 +97,14 @@ def test_idle_sessions_expire_and_watched_ones_do_not() -> None:
     assert set(m.sessions) == {watched.id}
     assert m.pool.cases[idle.slot] is None  # its slot is free again
     m.create(RunOptions(), 1.0, table1())
+
+
+def test_clients_beyond_the_limit_of_a_session_are_refused(tmp_path: Path) -> None:
+    with LiveServer(tmp_path, max_clients_per_session=1) as srv, srv.client() as http:
+        sid = http.post("/api/sessions").json()["id"]
+        url = f"{srv.ws_url}/api/sessions/{sid}/telemetry"
+        with connect(url) as first:
+            assert json.loads(first.recv(timeout=10))["type"] == "frame"
+            with pytest.raises(InvalidStatus) as refused:
+                connect(url)
+            assert refused.value.response.status_code == 429
