@@ -87,6 +87,12 @@ def serve(host: str | None = None, port: int | None = None, db_url: str | None =
         http=guarded_protocol(
             settings.header_timeout_s, settings.body_timeout_s, connection_bound(settings)
         ),
+        # Telemetry clients send nothing that matters: small messages only. A client that
+        # stops answering pings is closed by uvicorn (one that stops reading, by the hub).
+        ws="websockets-sansio",
+        ws_max_size=65536,
+        ws_ping_interval=20.0,
+        ws_ping_timeout=20.0,
     )
     server = uvicorn.Server(config)
     try:
