@@ -447,18 +447,40 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _compare(args: argparse.Namespace) -> int:
+def comparison_cases(options: RunOptions, table: Any, target: Any) -> list[Any]:
+    """The three controllers' cases of one comparison (CONTROLLER_NAMES' order); CliError
+    naming the flag when an option does not fit the engine or the scenario."""
+    cases = []
+    for name in CONTROLLER_NAMES:
+        try:
+            spec = options.model_copy(update={"controller": name}).to_run_spec()
+        except ValueError as exc:  # a field this engine does not have yet
+            raise CliError(_describe_option_error({"msg": str(exc)})) from None
+        cases.append(_case(spec, table, target))
+    return cases
+
+
+def compare_controllers(
+    options: RunOptions, table: Any, target: Any
+) -> tuple[dict[str, Any], list[str], list[Any]]:
+    """`expertpid compare`: the metrics of each controller (JSON-ready, keyed by name), the
+    divergence messages, and the cases run. POST /api/compare calls this too."""
     from sim.engine import Batch
 
-    options = _run_options(args)
-    table, target = _load_inputs(args, options)
-    cases = [_case(_spec(args, controller=name), table, target) for name in CONTROLLER_NAMES]
+    cases = comparison_cases(options, table, target)
     results: dict[str, Any] = {}
     problems = []
     for name, m in zip(CONTROLLER_NAMES, Batch(cases).run(), strict=True):
         results[name], diverged = _checked(m.to_dict(), name)
         if diverged:
             problems.append(diverged)
+    return results, problems, cases
+
+
+def _compare(args: argparse.Namespace) -> int:
+    options = _run_options(args)
+    table, target = _load_inputs(args, options)
+    results, problems, cases = compare_controllers(options, table, target)
     if args.json:
         print(_dumps(results))
     else:

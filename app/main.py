@@ -14,12 +14,13 @@ from anyio import CapacityLimiter, to_thread
 from fastapi import FastAPI
 from pydantic import BaseModel
 
-from app.api import health, kbs, sessions
+from app.api import compare, health, kbs, sessions
 from app.errors import StrictJSONResponse, install_error_handlers
 from app.live.loop import TickLoop
 from app.live.sessions import SessionManager
 from app.live.telemetry import TelemetryHub
 from app.middleware import BodySizeLimit, HeadAsGet
+from app.page import install_page
 from app.schemas import KnowledgeBaseWrite
 from app.settings import Settings
 from kb.store import KnowledgeBaseStore
@@ -111,6 +112,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(kbs.router)
     app.include_router(sessions.router)
     app.include_router(sessions.stats_router)
+    app.include_router(compare.router)
+    install_page(app)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
     app.add_middleware(HeadAsGet)
     return app

@@ -1,0 +1,183 @@
+// The page: the user's own live session (its id remembered in localStorage), its 3D view,
+// the bar, the knowledge-base editor, the live plots from the telemetry websocket, and the
+// comparison. window.__lab holds the page's state (session, editor, charts, switches).
+import { call, download } from "./api.js";
+import { Compare } from "./compare.js";
+import { Editor } from "./editor.js";
+import { Plots } from "./plots.js";
+
+const $ = (id) => document.getElementById(id);
+const STORE_KEY = "expertpid.session";
+
+class Lab {
+  constructor() {
+    this.session = null;
+    this.ws = null;
+    this.frames = 0;
+    this.lastFrame = null;
+    this.csv = null;
+    this.editor = new Editor(this);
+    this.plots = new Plots(this);
+    this.compare = new Compare(this);
+    this.charts = this.plots.charts;
+    this.bindBar();
+  }
+
+  message(text, bad = false) {
+    $("bar-message").textContent = text;
+    $("bar-message").classList.toggle("error", bad);
+  }
+
+  async start() {
+    this.features = (await call("GET", "/api/page")).data ?? {};
+    const known = localStorage.getItem(STORE_KEY);
+    let s = null;
+    if (known) {
+      const r = await call("GET", `/api/sessions/${encodeURIComponent(known)}`);
+      if (r.ok) s = r.data;
+    }
+    if (!s) s = await this.newSession();
+    if (!s) return;
+    this.attach(s);
+    await this.editor.load(s.kb.kb_id || "default");
+  }
+
+  async newSession() {
+    const r = await call("POST", "/api/sessions", {});
+    if (!r.ok) { this.message(`No session: ${r.problems.join("; ")}`, true); return null; }
+    localStorage.setItem(STORE_KEY, r.data.id);
+    return r.data;
+  }
+
+  attach(s) {
+    this.session = s;
+    this.plots.clear();
+    this.sessionChanged(s);
+    if (this.features?.viewer) $("viewer").src = s.viewer_url;
+    else $("viewer").srcdoc = "<p style='font:14px system-ui;padding:1em'>The 3D view is not installed on this server (viser).</p>";
+    $("csv").href = `/api/sessions/${s.id}/log.csv`;
+    this.connect();
+  }
+
+  /** Reflect a session read (GET/PATCH/action answers) in the bar. */
+  sessionChanged(s) {
+    this.session = s;
+    const st = s.settings;
+    const scen = $("scenario");
+    if (String(st.scenario).endsWith(".csv") || this.csv?.session === s.id && st.scenario === this.csv.name) {
+      scen.querySelector('option[value="csv"]').disabled = false;
+      scen.value = "csv";
+    } else {
+      scen.value = st.scenario;
+    }
+    $("controller").value = st.controller;
+    $("smoothing").value = st.smoothing;
+    $("speed").value = st.real_time_factor;
+    $("distance-band").value = st.distance_band_m;
+    $("angle-band").value = st.angle_band_deg;
+    $("window").value = st.window_s;
+    $("session-info").textContent = `session ${s.id}: ${s.state}, t = ${s.t.toFixed(2)} s`;
+  }
+
+  bindBar() {
+    const act = (name) => async () => {
+      const r = await call("POST", `/api/sessions/${this.session.id}/${name}`);
+      if (!r.ok) { this.message(r.problems.join("; "), true); return; }
+      this.message("");
+      this.sessionChanged(r.data);
+      if (name === "reset") this.plots.clear();
+    };
+    $("start").addEventListener("click", act("start"));
+    $("pause").addEventListener("click", act("pause"));
+    $("reset").addEventListener("click", act("reset"));
+    $("new-session").addEventListener("click", async () => {
+      if (this.session) await call("DELETE", `/api/sessions/${this.session.id}`);
+      const s = await this.newSession();
+      if (s) this.attach(s);
+    });
+    for (const [id, field, conv] of [["controller", "controller", String], ["smoothing", "smoothing", String],
+      ["speed", "real_time_factor", Number]]) {
+      $(id).addEventListener("change", () => this.patch({ [field]: conv($(id).value) }, [field]));
+    }
+    $("scenario").addEventListener("change", () => {
+      if ($("scenario").value !== "csv") this.patch({ scenario: $("scenario").value }, ["scenario"]);
+    });
+    $("scenario-file").addEventListener("change", async (ev) => {
+      const file = ev.target.files[0];
+      if (!file) return;
+      const text = await file.text();
+      const name = file.name.replace(/[^A-Za-z0-9_.-]+/g, "_").replace(/^(?!.*\.csv$)(.*)$/, "$1.csv").slice(-64);
+      const r = await call("PUT", `/api/sessions/${this.session.id}/scenario?name=${encodeURIComponent(name)}`, text, { "Content-Type": "text/csv" });
+      if (!r.ok) { this.message(r.problems.join("; "), true); return; }
+      this.csv = { session: this.session.id, name, text };
+      this.message(`Scenario: ${name}`);
+      this.sessionChanged(r.data);
+    });
+    $("plot-window").addEventListener("change", () => {
+      this.plots.windowS = Math.max(2, Number($("plot-window").value) || 20);
+      this.plots.dirty = true;
+    });
+    $("freeze").addEventListener("change", () => { this.plots.frozen = $("freeze").checked; this.plots.dirty = true; });
+    $("png").addEventListener("click", () => {
+      this.plots.savePng().toBlob((b) => download(`session-${this.session.id}-plots.png`, b));
+    });
+  }
+
+  /** PATCH the session; problems naming one of `fields` are shown in the bar. */
+  async patch(body, fields) {
+    const r = await call("PATCH", `/api/sessions/${this.session.id}`, body);
+    if (!r.ok) {
+      this.message(`Not changed: ${r.problems.join("; ")}`, true);
+      const fresh = await call("GET", `/api/sessions/${this.session.id}`);
+      if (fresh.ok) this.sessionChanged(fresh.data);
+      return null;
+    }
+    this.message(`Changed ${fields.join(", ")}`);
+    this.sessionChanged(r.data);
+    return r.data;
+  }
+
+  connect() {
+    if (this.ws) { this.ws.onclose = null; this.ws.close(); }
+    const proto = location.protocol === "https:" ? "wss:" : "ws:";
+    const ws = new WebSocket(`${proto}//${location.host}${this.session.telemetry_url}`);
+    this.ws = ws;
+    const sid = this.session.id;
+    ws.onmessage = (ev) => {
+      const m = JSON.parse(ev.data);
+      if (m.type === "frame") this.onFrame(m);
+      else if (m.type === "event") this.onEvent(m);
+    };
+    ws.onclose = () => {
+      if (this.ws !== ws || this.session?.id !== sid) return;
+      setTimeout(async () => {
+        const r = await call("GET", `/api/sessions/${sid}`);
+        if (r.ok) this.connect();
+        else { this.message("The session has expired: a new one was started", true); const s = await this.newSession(); if (s) this.attach(s); }
+      }, 1000);
+    };
+  }
+
+  onFrame(f) {
+    this.frames++;
+    this.lastFrame = f;
+    this.plots.push(f);
+    this.editor.light(f.rule.index);
+    if (this.session) {
+      this.session.state = f.state;
+      this.session.t = f.t;
+      $("session-info").textContent = `session ${this.session.id}: ${f.state}, t = ${f.t.toFixed(2)} s, rule ${f.rule.name}`;
+    }
+  }
+
+  onEvent(e) {
+    if (e.kind === "rule_switch") this.plots.addSwitch(e.t, e.to.name);
+    else if (e.kind === "reset") this.plots.clear();
+    else if (e.kind === "error") this.message(`Session stopped: ${e.message}`, true);
+    else if (e.kind === "settings" && this.session) this.sessionChanged({ ...this.session, settings: e.settings });
+  }
+}
+
+const lab = new Lab();
+window.__lab = lab;
+lab.start().then(() => { lab.ready = true; }, (err) => { lab.message(String(err), true); });

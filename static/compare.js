@@ -1,0 +1,148 @@
+// Compare: POST /api/compare (the CLI's `compare --json`) on the session's scenario and
+// settings with the editor's draft; the Table-2-style metrics with units and links to their
+// definitions, and the three trajectories in one x-y plot. Sweep: POST /api/sweep, a table of
+// where the paper's direction holds.
+import { call, el, fmt } from "./api.js";
+
+const $ = (id) => document.getElementById(id);
+const DOC = "/doc/metrics.md";
+export const METRICS = [
+  ["historical average deviation", "average_deviation_m", "m"],
+  ["overshoot", "overshoot_m", "m"],
+  ["steady-state deviation", "steady_state_deviation_m", "m"],
+  ["time cost", "time_cost_s", "s"],
+  ["max control jump, linear", "max_control_jump.linear", "command units"],
+  ["max control jump, angular", "max_control_jump.angular", "command units"],
+  ["rule switches", "rule_switches", "count"],
+  ["peak deviation", "peak_deviation_m", "m"],
+  ["final distance", "final_distance_m", "m"],
+  ["path length", "path_length_m", "m"],
+];
+const COLORS = { pid: "#6c757d", expert: "#d1495b", "expert-smooth": "#1d4e89", reference: "#edae49" };
+
+const pick = (m, key) => key.split(".").reduce((o, k) => (o == null ? o : o[k]), m);
+
+export class Compare {
+  constructor(lab) {
+    this.lab = lab;
+    this.result = null;
+    this.sweepResult = null;
+    $("compare").addEventListener("click", () => this.compare());
+    $("sweep").addEventListener("click", () => this.sweep());
+  }
+
+  status(text, bad = false) {
+    $("compare-status").textContent = text;
+    $("compare-status").classList.toggle("error", bad);
+  }
+
+  body() {
+    const s = { ...(this.lab.session?.settings ?? {}) };
+    for (const k of ["kb_id", "kb_version", "real_time_factor", "controller"]) delete s[k];
+    const body = { ...s, kb: this.lab.editor.draft };
+    if (this.lab.csv && String(s.scenario).endsWith(".csv")) body.scenario_csv = this.lab.csv.text;
+    else if (String(s.scenario).endsWith(".csv")) body.scenario = "rear";
+    return body;
+  }
+
+  async compare() {
+    this.status("Comparing…");
+    const body = this.body();
+    const r = await call("POST", "/api/compare", body);
+    if (!r.ok) {
+      const rest = this.lab.editor.showProblems(r.problems, "kb.");
+      this.status(`Not compared: ${rest.length ? rest.join("; ") : "see the marked fields of the editor"}`, true);
+      return;
+    }
+    this.result = r.data;
+    this.request = body;
+    this.status(`${r.data.scenario}, seed ${r.data.seed}, ${fmt(r.data.duration_s)} s, knowledge base "${r.data.kb_name}"${r.data.diverged.length ? " — " + r.data.diverged.join("; ") : ""}`);
+    this.renderMetrics(r.data.metrics);
+    this.drawXY(r.data.trajectories);
+  }
+
+  renderMetrics(metrics) {
+    const head = el("tr", {}, el("th", { scope: "col", text: "controller" }),
+      ...METRICS.map(([label, key, unit]) => el("th", { scope: "col" },
+        el("a", { href: `${DOC}#${key.split(".")[0]}`, text: label, title: `definition of ${key}` }),
+        el("span", { class: "unit", text: unit }))));
+    const rows = Object.entries(metrics).map(([name, m]) => el("tr", { "data-controller": name },
+      el("th", { scope: "row", text: name }),
+      ...METRICS.map(([, key]) => el("td", { "data-key": key, text: fmt(pick(m, key)) }))));
+    $("metrics").replaceChildren(el("caption", { text: "Table 2, simulated: lower is better" }), head, ...rows);
+  }
+
+  drawXY(traj) {
+    const canvas = $("xy");
+    const ctx = canvas.getContext("2d");
+    const W = canvas.width, H = canvas.height, pad = 34;
+    ctx.clearRect(0, 0, W, H);
+    const names = Object.keys(traj);
+    if (!names.length) return;
+    let [x0, x1, y0, y1] = [Infinity, -Infinity, Infinity, -Infinity];
+    for (const n of names) {
+      traj[n].x.forEach((x, i) => {
+        const y = traj[n].y[i];
+        if (x == null || y == null) return;
+        x0 = Math.min(x0, x); x1 = Math.max(x1, x); y0 = Math.min(y0, y); y1 = Math.max(y1, y);
+      });
+    }
+    const span = Math.max(x1 - x0, y1 - y0, 1e-6) * 1.08;
+    const cx = (x0 + x1) / 2, cy = (y0 + y1) / 2;
+    const scale = Math.min(W - 2 * pad, H - 2 * pad) / span;
+    const px = (x) => W / 2 + (x - cx) * scale;
+    const py = (y) => H / 2 - (y - cy) * scale;
+    ctx.fillStyle = "#fff";
+    ctx.fillRect(0, 0, W, H);
+    // A 1 m grid, labelled.
+    ctx.strokeStyle = "#e5e8ec";
+    ctx.fillStyle = "#6b7280";
+    ctx.font = "11px system-ui, sans-serif";
+    const step = span > 20 ? 5 : span > 8 ? 2 : span > 3 ? 1 : 0.5;
+    for (let g = Math.ceil((cx - span / 2) / step) * step; g <= cx + span / 2; g += step) {
+      ctx.beginPath(); ctx.moveTo(px(g), 0); ctx.lineTo(px(g), H); ctx.stroke();
+      ctx.fillText(fmt(g, 3), px(g) + 2, H - 4);
+    }
+    for (let g = Math.ceil((cy - span / 2) / step) * step; g <= cy + span / 2; g += step) {
+      ctx.beginPath(); ctx.moveTo(0, py(g)); ctx.lineTo(W, py(g)); ctx.stroke();
+      ctx.fillText(fmt(g, 3), 2, py(g) - 2);
+    }
+    for (const n of ["reference", "pid", "expert-smooth", "expert"]) {
+      const t = traj[n];
+      if (!t) continue;
+      ctx.strokeStyle = COLORS[n];
+      ctx.lineWidth = n === "reference" ? 1 : 2;
+      ctx.setLineDash(n === "reference" ? [5, 4] : n === "expert" ? [2, 2] : []);
+      ctx.beginPath();
+      t.x.forEach((x, i) => { if (x != null) (i ? ctx.lineTo : ctx.moveTo).call(ctx, px(x), py(t.y[i])); });
+      ctx.stroke();
+    }
+    ctx.setLineDash([]);
+    let ly = 14;
+    for (const n of ["pid", "expert", "expert-smooth", "reference"]) {
+      ctx.fillStyle = COLORS[n];
+      ctx.fillRect(W - 150, ly - 8, 14, 3);
+      ctx.fillStyle = "#1b1f24";
+      ctx.fillText(n === "reference" ? "UAV (reference point)" : n, W - 130, ly - 3);
+      ly += 15;
+    }
+    ctx.fillText("x [m] →, y [m] ↑", pad, 14);
+  }
+
+  async sweep() {
+    this.status("Sweeping…");
+    const body = this.body();
+    body.scales = [1, 2, 4, 6];
+    body.speeds = [0.4, 0.6, 0.8, 1.0];
+    const r = await call("POST", "/api/sweep", body);
+    if (!r.ok) { this.status(`Not swept: ${r.problems.join("; ")}`, true); return; }
+    this.sweepResult = r.data;
+    this.status(`Sweep of ${r.data.scenario}: where expert-smooth beats the PID as the paper says (jump_halved: smoothing at most halves the jumps)`);
+    const head = el("tr", {}, el("th", { scope: "col", text: "command scale" }), el("th", { scope: "col", text: "v_max [m/s]" }),
+      ...r.data.checks.map((c) => el("th", { scope: "col", text: c })));
+    const rows = r.data.rows.map((row) => el("tr", {}, el("th", { scope: "row", text: fmt(row.command_scale) }),
+      el("td", { text: fmt(row.speed_max_m_s) }),
+      ...r.data.checks.map((c) => el("td", { class: row.holds[c] ? "yes" : "no", text: row.holds[c] ? "yes" : "no" }))));
+    $("sweep-table").replaceChildren(el("caption", { text: "Where the paper's direction holds" }), head, ...rows);
+  }
+}

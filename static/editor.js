@@ -1,0 +1,381 @@
+// The knowledge-base editor: the rule table as a grid of labelled inputs (rows: distance
+// ranges, columns: heading-error ranges), thresholds and boundary sides at the headers,
+// the draft applied to the session (PUT /api/sessions/{id}/kb) or saved to the library
+// (PUT /api/kbs/{id} with If-Match: a 412 shows theirs and never overwrites), versions,
+// import/export, the server's 422 problems at their fields, the cell in force lit.
+import { call, download, el, fmt, splitProblem } from "./api.js";
+
+const GAINS = ["kp", "ki", "kd"];
+const CHANNELS = ["angular", "linear"];
+const READ_ONLY = ["id", "version", "is_default", "created_at", "updated_at"];
+const $ = (id) => document.getElementById(id);
+
+export class Editor {
+  constructor(lab) {
+    this.lab = lab;
+    this.kbId = "default";
+    this.etag = null;
+    this.version = null;
+    this.draft = null;
+    this.lit = -1;
+    $("kb-load").addEventListener("click", () => this.load($("kb-select").value));
+    $("apply").addEventListener("click", () => this.apply());
+    $("save").addEventListener("click", () => this.save());
+    $("export").addEventListener("click", () => this.export());
+    $("import").addEventListener("change", (ev) => this.importFile(ev.target.files[0]));
+    $("add-row").addEventListener("click", () => this.addAxis("distance"));
+    $("add-col").addEventListener("click", () => this.addAxis("angle"));
+    $("kb-name").addEventListener("input", (ev) => { this.draft.name = ev.target.value; });
+    $("version-compare").addEventListener("click", () => this.compareVersion());
+    $("version-restore").addEventListener("click", () => this.restoreVersion());
+    for (const id of ["distance-band", "angle-band", "window"]) {
+      $(id).addEventListener("change", () => this.smoothingChanged());
+    }
+  }
+
+  status(text, bad = false) {
+    $("kb-status").textContent = text;
+    $("kb-status").classList.toggle("error", bad);
+  }
+
+  async listLibrary() {
+    const r = await call("GET", "/api/kbs");
+    if (!r.ok) return;
+    const sel = $("kb-select");
+    sel.replaceChildren(...r.data.items.map((k) =>
+      el("option", { value: k.id, selected: k.id === this.kbId, text: `${k.name} (${k.id}, v${k.version})` })));
+  }
+
+  async load(kbId) {
+    const r = await call("GET", `/api/kbs/${encodeURIComponent(kbId)}`);
+    if (!r.ok) { this.status(r.problems.join("; "), true); return; }
+    this.kbId = kbId;
+    this.etag = r.etag;
+    this.version = r.data.version;
+    this.setDraft(r.data);
+    this.status(`${r.data.name}: version ${r.data.version} of "${kbId}"`);
+    $("conflict").hidden = true;
+    await Promise.all([this.listLibrary(), this.listVersions()]);
+  }
+
+  setDraft(doc) {
+    const d = structuredClone(doc);
+    for (const k of READ_ONLY) delete d[k];
+    this.draft = d;
+    this.render();
+  }
+
+  // --- the grid -------------------------------------------------------------------------
+
+  render() {
+    const d = this.draft;
+    $("kb-name").value = d.name;
+    const grid = $("grid");
+    const rows = d.rules.length, cols = d.rules[0]?.length ?? 0;
+    const head = el("tr", {}, el("th", { scope: "col", text: "e_l \\ |e_a|" }));
+    for (let j = 0; j < cols; j++) head.append(this.header("angle", j, cols));
+    const body = [head];
+    for (let i = 0; i < rows; i++) {
+      const tr = el("tr", {}, this.header("distance", i, rows));
+      for (let j = 0; j < cols; j++) tr.append(this.cell(i, j));
+      body.push(tr);
+    }
+    grid.replaceChildren(...body);
+    this.light(this.lit);
+    this.smoothingChanged(false);
+  }
+
+  range(axis, k) {
+    const t = axis === "distance" ? this.draft.distance_thresholds_m : this.draft.angle_thresholds_deg;
+    const sides = axis === "distance" ? this.draft.distance_boundaries : this.draft.angle_boundaries;
+    const unit = axis === "distance" ? " m" : "°";
+    const lo = k === 0 ? (axis === "distance" ? "0" : "0") : fmt(t[k - 1]);
+    const hi = k === t.length ? (axis === "distance" ? "∞" : "180") : fmt(t[k]);
+    const open = k === 0 ? "[" : sides[k - 1] === "above" ? "[" : "(";
+    const close = k === t.length ? "]" : sides[k] === "below" ? "]" : ")";
+    return `${open}${lo}, ${hi}${close}${unit}`;
+  }
+
+  header(axis, k, n) {
+    const isD = axis === "distance";
+    const key = isD ? "distance" : "angle";
+    const tKey = isD ? "distance_thresholds_m" : "angle_thresholds_deg";
+    const sKey = isD ? "distance_boundaries" : "angle_boundaries";
+    const what = isD ? "row" : "column";
+    const th = el("th", { scope: isD ? "row" : "col" }, el("span", { class: "range", text: `${isD ? "e_l" : "|e_a|"} ${this.range(key, k)}` }));
+    if (k > 0) {
+      const m = k - 1;
+      const label = `${isD ? "distance" : "angle"} threshold ${m + 1} [${isD ? "m" : "deg"}]`;
+      const input = el("input", { type: "number", step: isD ? "0.1" : "1", value: this.draft[tKey][m],
+        "aria-label": label, "data-path": `${tKey}[${m}]`, title: label });
+      input.addEventListener("change", () => { this.draft[tKey][m] = Number(input.value); this.renderKeepFocus(input); });
+      const side = el("select", { "aria-label": `${label}: side of the boundary value`, "data-path": `${sKey}[${m}]`,
+        title: "the side the boundary value belongs to" },
+        el("option", { value: "below", text: "= below", selected: this.draft[sKey][m] === "below" }),
+        el("option", { value: "above", text: "= above", selected: this.draft[sKey][m] === "above" }));
+      side.addEventListener("change", () => { this.draft[sKey][m] = side.value; this.renderKeepFocus(side); });
+      th.append(el("label", { class: "thr" }, isD ? "from " : "from ", input), side);
+    }
+    if (n > 1) {
+      th.append(el("button", { type: "button", text: "×", title: `remove this ${what}`,
+        "aria-label": `remove ${what} ${k + 1}`, onclick: () => this.removeAxis(axis, k) }));
+    }
+    return th;
+  }
+
+  cell(i, j) {
+    const c = this.draft.rules[i][j];
+    const inferred = new Set(c.inferred || []);
+    const where = `rules[${i}][${j}]`;
+    const name = el("input", { type: "text", class: "cell-name", value: c.name, "data-path": `${where}.name`,
+      "aria-label": `rule ${i + 1},${j + 1} name` });
+    name.addEventListener("input", () => { c.name = name.value; });
+    const td = el("td", { "data-cell": `${i},${j}` }, name);
+    if (inferred.size) td.append(el("span", { class: "badge", text: "inferred", title: `inferred: ${[...inferred].join(", ")}` }));
+    const gains = el("div", { class: "gains" }, el("span", {}), ...GAINS.map((g) => el("span", { text: g })));
+    for (const ch of CHANNELS) {
+      gains.append(el("span", { text: ch === "angular" ? "ang" : "lin", title: ch }));
+      for (const g of GAINS) {
+        const path = `${where}.${ch}.${g}`;
+        const input = el("input", { type: "number", step: "0.01", value: c[ch][g], "data-path": path,
+          "aria-label": `rule ${c.name} ${ch} ${g}`, class: inferred.has(`${ch}.${g}`) ? "inferred" : null,
+          title: inferred.has(`${ch}.${g}`) ? `${ch} ${g} (inferred: the paper's PDF lost it)` : `${ch} ${g}` });
+        input.addEventListener("input", () => {
+          c[ch][g] = input.value === "" ? null : Number(input.value);
+          this.clearProblem(input);
+        });
+        gains.append(input);
+      }
+    }
+    td.append(gains);
+    return td;
+  }
+
+  renderKeepFocus(input) {
+    const path = input.dataset.path;
+    this.render();
+    document.querySelector(`[data-path="${CSS.escape(path)}"]`)?.focus();
+  }
+
+  addAxis(axis) {
+    const d = this.draft;
+    const isD = axis === "distance";
+    const t = isD ? d.distance_thresholds_m : d.angle_thresholds_deg;
+    const sides = isD ? d.distance_boundaries : d.angle_boundaries;
+    const last = t.length ? t[t.length - 1] : 0;
+    t.push(isD ? last + 2 : Math.min(179, last + (180 - last) / 2));
+    sides.push(sides.length ? sides[sides.length - 1] : "below");
+    if (isD) d.rules.push(structuredClone(d.rules[d.rules.length - 1]).map((c) => ({ ...c, name: `${c.name}-2`, inferred: [] })));
+    else for (const row of d.rules) row.push({ ...structuredClone(row[row.length - 1]), inferred: [] });
+    if (!isD) for (const row of d.rules) row[row.length - 1].name += "-2";
+    this.render();
+  }
+
+  removeAxis(axis, k) {
+    const d = this.draft;
+    const isD = axis === "distance";
+    const t = isD ? d.distance_thresholds_m : d.angle_thresholds_deg;
+    const sides = isD ? d.distance_boundaries : d.angle_boundaries;
+    const m = Math.max(0, k - 1); // the boundary below the range goes with it (the first: the one above)
+    t.splice(m, 1);
+    sides.splice(m, 1);
+    if (isD) d.rules.splice(k, 1);
+    else for (const row of d.rules) row.splice(k, 1);
+    this.render();
+  }
+
+  /** Light the cell of rule index `rule` (row-major), as the telemetry says it is in force. */
+  light(rule) {
+    this.lit = rule;
+    const cols = this.draft?.rules[0]?.length ?? 1;
+    const want = rule >= 0 ? `${Math.floor(rule / cols)},${rule % cols}` : "";
+    for (const td of $("grid").querySelectorAll("td.lit")) if (td.dataset.cell !== want) td.classList.remove("lit");
+    if (want) $("grid").querySelector(`td[data-cell="${want}"]`)?.classList.add("lit");
+  }
+
+  // --- problems at their fields ---------------------------------------------------------
+
+  clearProblems() {
+    for (const f of document.querySelectorAll("[aria-invalid=true]")) this.clearProblem(f);
+  }
+
+  clearProblem(field) {
+    field.removeAttribute("aria-invalid");
+    const msg = field.parentElement?.querySelector(`.problem[data-for="${CSS.escape(field.dataset.path || "")}"]`);
+    msg?.remove();
+  }
+
+  /** Show each "path: reason" at its field; returns the problems that have no field here. */
+  showProblems(problems, prefix = "") {
+    this.clearProblems();
+    const rest = [];
+    for (const p of problems) {
+      let [path, reason] = splitProblem(p);
+      if (prefix && path.startsWith(prefix)) path = path.slice(prefix.length);
+      const field = path && document.querySelector(`#grid [data-path="${CSS.escape(path)}"], .editor [data-path="${CSS.escape(path)}"]`);
+      if (!field) { rest.push(p); continue; }
+      field.setAttribute("aria-invalid", "true");
+      const msg = el("span", { class: "problem", "data-for": path, role: "alert", text: `${path}: ${reason}` });
+      field.insertAdjacentElement("afterend", msg);
+    }
+    return rest;
+  }
+
+  // --- apply, save, conflicts -------------------------------------------------------------
+
+  async apply() {
+    const sid = this.lab.session?.id;
+    if (!sid) return;
+    const r = await call("PUT", `/api/sessions/${sid}/kb`, this.draft);
+    if (!r.ok) {
+      const rest = this.showProblems(r.problems);
+      this.status(`Not applied: ${r.problems.length} problem(s)${rest.length ? ": " + rest.join("; ") : " (marked at their fields)"}`, true);
+      return false;
+    }
+    this.clearProblems();
+    this.lab.sessionChanged(r.data);
+    this.status(`Applied to session ${sid} (sha256 ${String(r.data.kb.sha256 || "").slice(0, 10)}…)`);
+    return true;
+  }
+
+  async save() {
+    const r = await call("PUT", `/api/kbs/${encodeURIComponent(this.kbId)}`, this.draft, { "If-Match": this.etag || "*" });
+    if (r.status === 412) { await this.conflict(); return; }
+    if (!r.ok) {
+      const rest = this.showProblems(r.problems);
+      this.status(`Not saved: ${rest.length ? rest.join("; ") : "see the marked fields"}`, true);
+      return;
+    }
+    this.clearProblems();
+    this.etag = r.etag;
+    this.version = r.data.version;
+    $("conflict").hidden = true;
+    this.status(`Saved as version ${r.data.version} of "${this.kbId}"`);
+    await Promise.all([this.listLibrary(), this.listVersions()]);
+  }
+
+  /** Someone saved in between: show what they changed against this draft, offer to load
+   * theirs or keep both (save this draft as a new knowledge base). Nothing is overwritten. */
+  async conflict() {
+    const r = await call("GET", `/api/kbs/${encodeURIComponent(this.kbId)}`);
+    const box = $("conflict");
+    if (!r.ok) { this.status(r.problems.join("; "), true); return; }
+    const theirs = r.data;
+    this.theirs = theirs;
+    const changes = diffDocs(theirs, this.draft);
+    box.replaceChildren(
+      el("strong", { text: `Conflict: version ${theirs.version} of "${this.kbId}" was saved by someone else since you loaded version ${this.version}. Your draft is kept; nothing was overwritten.` }),
+      el("p", { text: "Theirs differs from your draft in:" }),
+      el("ul", {}, ...(changes.length ? changes : ["nothing: the same content"]).map((c) => el("li", { text: c }))),
+      el("button", { type: "button", id: "conflict-reload", text: "Load theirs (discard my draft)", onclick: () => this.load(this.kbId) }),
+      " ",
+      el("button", { type: "button", id: "conflict-copy", text: "Save mine as a new knowledge base", onclick: () => this.saveAsNew() }),
+    );
+    box.hidden = false;
+    this.status(`Not saved: conflict with version ${theirs.version}`, true);
+  }
+
+  async saveAsNew() {
+    const doc = { ...this.draft, name: `${this.draft.name} (mine)`.slice(0, 100) };
+    const r = await call("POST", "/api/kbs", doc);
+    if (!r.ok) { this.status(r.problems.join("; "), true); return; }
+    $("conflict").hidden = true;
+    await this.load(r.data.id);
+  }
+
+  // --- versions ---------------------------------------------------------------------------
+
+  async listVersions() {
+    const r = await call("GET", `/api/kbs/${encodeURIComponent(this.kbId)}/versions`);
+    if (!r.ok) return;
+    const items = r.data.items ?? r.data;
+    $("version-select").replaceChildren(...items.slice().reverse().map((v) =>
+      el("option", { value: v.version, text: `v${v.version} ${v.action}${v.restored_from ? ` (from v${v.restored_from})` : ""}` })));
+  }
+
+  async compareVersion() {
+    const n = $("version-select").value;
+    const r = await call("GET", `/api/kbs/${encodeURIComponent(this.kbId)}/versions/${n}`);
+    if (!r.ok) { this.status(r.problems.join("; "), true); return; }
+    const doc = r.data.document;
+    const changes = doc ? diffDocs(doc, this.draft) : ["that version is a deletion"];
+    $("version-diff").replaceChildren(el("p", { text: `Version ${n} against the draft: ${changes.length} change(s)` }),
+      el("ul", {}, ...changes.map((c) => el("li", { text: c }))));
+  }
+
+  async restoreVersion() {
+    const n = $("version-select").value;
+    const r = await call("POST", `/api/kbs/${encodeURIComponent(this.kbId)}/versions/${n}/restore`, undefined, { "If-Match": this.etag || "*" });
+    if (r.status === 412) { await this.conflict(); return; }
+    if (!r.ok) { this.status(r.problems.join("; "), true); return; }
+    await this.load(this.kbId);
+    this.status(`Restored version ${n} as version ${this.version}`);
+  }
+
+  // --- import, export ---------------------------------------------------------------------
+
+  export() {
+    const text = JSON.stringify(this.draft, null, 2) + "\n";
+    download(`${this.draft.name.replace(/[^A-Za-z0-9_.-]+/g, "_") || "kb"}.json`, new Blob([text], { type: "application/json" }));
+  }
+
+  async importFile(file) {
+    if (!file) return;
+    try {
+      const doc = JSON.parse(await file.text());
+      if (!doc || !Array.isArray(doc.rules)) throw new Error("not a knowledge-base document (no rules)");
+      this.setDraft(doc);
+      this.status(`Imported ${file.name} as the draft: Apply runs it, Save writes it to "${this.kbId}"`);
+    } catch (err) {
+      this.status(`${file.name}: ${err.message}`, true);
+    }
+    $("import").value = "";
+  }
+
+  // --- smoothing --------------------------------------------------------------------------
+
+  async smoothingChanged(patch = true) {
+    const bands = { distance_band_m: Number($("distance-band").value || 0), angle_band_deg: Number($("angle-band").value || 0) };
+    if (patch && this.lab.session) {
+      const w = Number($("window").value);
+      await this.lab.patch({ ...bands, ...(w > 0 ? { window_s: w } : {}) }, ["distance_band_m", "angle_band_deg", "window_s"]);
+    }
+    const r = await call("POST", "/api/smoothing", { kb: this.draft, ...bands });
+    const table = $("cubics");
+    if (!r.ok) {
+      table.replaceChildren(el("caption", { class: "problem", text: r.problems.join("; ") }));
+      return;
+    }
+    const rows = [el("tr", {}, ...["boundary", "a", "b", "c", "d"].map((h) => el("th", { scope: "col", text: h })))];
+    for (const [axis, x] of [["distance", "e_l [m]"], ["angle", "|e_a| [rad]"]]) {
+      for (const b of r.data[axis]) {
+        rows.push(el("tr", {}, el("th", { scope: "row", text: `${x} at ${fmt(b.threshold)} ${b.unit}` }),
+          ...["a", "b", "c", "d"].map((k) => el("td", { text: fmt(b.cubic[k], 5) }))));
+      }
+    }
+    table.replaceChildren(el("caption", { text: "weight w(x) = a x³ + b x² + c x + d inside each boundary's band (zero: no band)" }), ...rows);
+  }
+}
+
+/** What differs between two documents, as "cell row,col (name): linear.kp 0.2 -> 0.3" lines. */
+export function diffDocs(a, b) {
+  const out = [];
+  for (const k of ["name", "distance_thresholds_m", "distance_boundaries", "angle_thresholds_deg", "angle_boundaries"]) {
+    if (JSON.stringify(a[k]) !== JSON.stringify(b[k])) out.push(`${k}: ${JSON.stringify(a[k])} -> ${JSON.stringify(b[k])}`);
+  }
+  const rows = Math.max(a.rules.length, b.rules.length);
+  for (let i = 0; i < rows; i++) {
+    const cols = Math.max(a.rules[i]?.length ?? 0, b.rules[i]?.length ?? 0);
+    for (let j = 0; j < cols; j++) {
+      const ca = a.rules[i]?.[j], cb = b.rules[i]?.[j];
+      if (!ca || !cb) { out.push(`cell ${i + 1},${j + 1}: ${ca ? "removed" : "added"}`); continue; }
+      const parts = [];
+      if (ca.name !== cb.name) parts.push(`name ${ca.name} -> ${cb.name}`);
+      for (const ch of CHANNELS) for (const g of GAINS) {
+        if (ca[ch][g] !== cb[ch][g]) parts.push(`${ch}.${g} ${ca[ch][g]} -> ${cb[ch][g]}`);
+      }
+      if (parts.length) out.push(`cell ${i + 1},${j + 1} (${ca.name}): ${parts.join(", ")}`);
+    }
+  }
+  return out;
+}

@@ -1,0 +1,118 @@
+"""The harness of the page's browser tests and of scripts/screenshots: a real uvicorn server
+of the app on a free port (its own SQLite file), and Debian's Chromium, headless, driven by
+Playwright (`executable_path`; Playwright's own browser downloads are never used)."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+from urllib.parse import urlsplit
+
+import uvicorn
+
+from app.main import create_app
+from app.settings import Settings
+
+CHROMIUM = Path("/usr/bin/chromium")
+LAUNCH_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+LOCAL_HOSTS = {"127.0.0.1", "localhost"}
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@contextmanager
+def served_app(data_dir: Path, **settings: Any) -> Iterator[str]:
+    """The app served by uvicorn in a thread; yields its base URL."""
+    port = free_port()
+    app = create_app(Settings(db_url=f"sqlite:///{data_dir / 'page.db'}", **settings))
+    config = uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning")
+    server = uvicorn.Server(config)
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 60
+    while not server.started:
+        if not thread.is_alive() or time.monotonic() > deadline:
+            raise RuntimeError("the server did not start")
+        time.sleep(0.05)
+    try:
+        yield f"http://127.0.0.1:{port}"
+    finally:
+        server.should_exit = True
+        thread.join(15)
+
+
+class PageLog:
+    """What a page said and fetched: console errors, page errors, failed requests, the 4xx
+    answers (a rejected draft is one, and the page shows it), and every URL requested."""
+
+    def __init__(self) -> None:
+        self.errors: list[str] = []
+        self.rejected: list[str] = []  # Chromium's notes of 4xx answers the page handles
+        self.urls: list[str] = []
+
+    def _console(self, m: Any) -> None:
+        if m.type != "error":
+            return
+        if m.text.startswith("Failed to load resource: the server responded with a status of 4"):
+            self.rejected.append(m.text)
+        else:
+            self.errors.append(m.text)
+
+    def attach(self, page: Any) -> None:
+        page.on("console", self._console)
+        page.on("pageerror", lambda e: self.errors.append(f"page error: {e}"))
+        page.on("requestfailed", lambda r: self.errors.append(f"failed: {r.url}"))
+        page.on("request", lambda r: self.urls.append(r.url))
+
+    def foreign(self) -> list[str]:
+        """Requests to anything but this machine (data:, blob: and about: stay local)."""
+        out = []
+        for url in self.urls:
+            parts = urlsplit(url)
+            if parts.scheme in ("data", "blob", "about"):
+                continue
+            if parts.hostname not in LOCAL_HOSTS:
+                out.append(url)
+        return out
+
+
+@contextmanager
+def browser_page(width: int = 1280, height: int = 800) -> Iterator[tuple[Any, PageLog]]:
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=str(CHROMIUM), args=LAUNCH_ARGS)
+        try:
+            context = browser.new_context(viewport={"width": width, "height": height},
+                                          accept_downloads=True)  # fmt: skip
+            page = context.new_page()
+            page.set_default_timeout(30_000)
+            log = PageLog()
+            log.attach(page)
+            yield page, log
+        finally:
+            browser.close()
+
+
+def open_lab(page: Any, base: str) -> None:
+    """Load the page and wait until it has its session, its knowledge base and a frame."""
+    page.goto(base + "/")
+    page.wait_for_function("window.__lab && window.__lab.ready && window.__lab.frames > 0")

@@ -1,0 +1,208 @@
+"""The page in a real browser (headless Chromium, tests/page_support.py) against a real server:
+it loads without a console error or a request leaving this machine; a gain edited and
+applied reaches the session and its plots; a rule switch is marked on the plot; an invalid
+value shows the server's message at its field; a stale save shows the conflict and keeps
+both; compare shows the three rows `expertpid compare --json` prints.
+
+One browser and one server for the module; each test waits on conditions, never a fixed time.
+Skipped when /usr/bin/chromium is missing (`apt-get install -y chromium`; .ci/run does it).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+from page_support import CHROMIUM, browser_page, open_lab, served_app
+
+from app.cli import flag_of
+from app.options import RunOptions
+
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.skipif(
+        not CHROMIUM.exists(), reason="needs Debian's chromium at /usr/bin/chromium"
+    ),
+]
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Any, Any, str]]:
+    pytest.importorskip("playwright")
+    data = tmp_path_factory.mktemp("page")
+    with served_app(data) as base, browser_page() as (page, log):
+        open_lab(page, base)
+        yield page, log, base
+
+
+def js(page: Any, expr: str) -> Any:
+    return page.evaluate(expr)
+
+
+def test_the_page_loads_cleanly_with_labelled_inputs(lab: tuple[Any, Any, str]) -> None:
+    page, log, _base = lab
+    assert page.title() == "Expert-PID tracking lab"
+    assert js(page, "document.querySelectorAll('#grid td').length") == 9  # Table 1: 3 x 3
+    assert js(page, "document.querySelectorAll('#grid input.inferred').length") > 0
+    unlabelled = js(
+        page,
+        """[...document.querySelectorAll('input, select')]
+        .filter(e => !e.labels?.length && !e.getAttribute('aria-label'))
+        .map(e => e.id || e.outerHTML)""",
+    )
+    assert unlabelled == []
+    session = js(page, "window.__lab.session.id")
+    assert js(page, "localStorage.getItem('expertpid.session')") == session
+    assert log.errors == []
+    assert log.rejected == []  # no request of a fresh load fails
+    assert log.foreign() == []
+
+
+def test_the_3d_view_renders_in_its_frame(lab: tuple[Any, Any, str]) -> None:
+    page, log, base = lab
+    if not httpx.get(base + "/api/page").json()["viewer"]:
+        pytest.skip("this server has no 3D view (viser not installed)")
+    frame = page.frame_locator("#viewer")
+    frame.locator("canvas").first.wait_for(state="visible")
+    assert "Connected" in frame.locator("body").inner_text()
+    assert log.foreign() == []
+
+
+def test_a_rule_switch_is_marked_on_the_plot(lab: tuple[Any, Any, str]) -> None:
+    page, log, _base = lab
+    page.click("#start")
+    # The rear scenario switches rules within its first two seconds (README).
+    page.wait_for_function("window.__lab.plots.switches.length > 0")
+    mark = js(page, "window.__lab.plots.switches[0]")
+    names = [c["name"] for row in js(page, "window.__lab.editor.draft.rules") for c in row]
+    assert mark["name"] in names
+    page.wait_for_function(f"window.__lab.charts.u.data[0].at(-1) > {mark['t']}")
+    t = js(page, "window.__lab.charts.u.data[0]")
+    assert t[0] <= mark["t"] <= t[-1]  # on the plotted time axis
+    assert js(page, "window.__lab.charts.u.data.length") == 5  # applied and unsmoothed
+    assert log.errors == []
+
+
+def test_an_applied_gain_reaches_the_session_and_its_plot(lab: tuple[Any, Any, str]) -> None:
+    page, log, base = lab
+    page.select_option("#controller", "expert")  # no blending: the gains are the cell's own
+    page.wait_for_function("window.__lab.session.settings.controller === 'expert'")
+    sid = js(page, "window.__lab.session.id")
+    if js(page, "window.__lab.session.state") != "running":
+        page.click("#reset")
+        page.click("#start")
+    for field in page.locator('#grid input[data-path$=".linear.kp"]').all():
+        field.fill("0.77")
+    page.click("#apply")
+    page.wait_for_function("window.__lab.lastFrame.gains.kp_l === 0.77")
+    page.wait_for_function("window.__lab.charts.gains.data[4].includes(0.77)")
+    session = httpx.get(f"{base}/api/sessions/{sid}").json()
+    assert session["kb"]["sha256"]  # a draft is in force
+    rows = httpx.get(f"{base}/api/sessions/{sid}/log.csv").text.strip().splitlines()
+    header = rows[0].split(",")
+    assert float(rows[-1].split(",")[header.index("kp_l")]) == 0.77
+    assert log.errors == []
+
+
+def test_an_invalid_value_shows_the_servers_message_at_its_field(
+    lab: tuple[Any, Any, str],
+) -> None:
+    page, _log, base = lab
+    path = "rules[0][1].angular.kp"
+    page.fill(f'#grid input[data-path="{path}"]', "-1")
+    draft = js(page, "window.__lab.editor.draft")
+    page.click("#apply")
+    shown = page.locator(f'.problem[data-for="{path}"]')
+    shown.wait_for()
+    sid = js(page, "window.__lab.session.id")
+    r = httpx.put(f"{base}/api/sessions/{sid}/kb", json=draft)
+    assert r.status_code == 422
+    want = [p for p in r.json()["problems"] if p.startswith(path + ": ")]
+    assert want and shown.inner_text() == want[0]
+    field = page.locator(f'#grid input[data-path="{path}"]')
+    assert field.get_attribute("aria-invalid") == "true"
+    page.fill(f'#grid input[data-path="{path}"]', "0.4")
+    assert field.get_attribute("aria-invalid") is None
+
+
+def test_a_stale_save_shows_the_conflict_and_keeps_both(lab: tuple[Any, Any, str]) -> None:
+    page, log, base = lab
+    page.click("#kb-load")
+    page.wait_for_function("window.__lab.editor.etag !== null")
+    # Someone else saves a new version in between.
+    current = httpx.get(f"{base}/api/kbs/default")
+    theirs = current.json()
+    before = theirs["rules"][2][2]["angular"]["kp"]
+    theirs["rules"][2][2]["angular"]["kp"] = 0.65
+    r = httpx.put(
+        f"{base}/api/kbs/default", json=theirs, headers={"If-Match": current.headers["ETag"]}
+    )
+    assert r.status_code == 200, r.text
+    path = "rules[0][0].linear.kd"
+    page.fill(f'#grid input[data-path="{path}"]', "0.06")
+    page.click("#save")
+    box = page.locator("#conflict")
+    box.wait_for(state="visible")
+    text = box.inner_text()
+    assert f"version {r.json()['version']}" in text
+    assert f"angular.kp 0.65 -> {before:g}" in text  # what they changed, against my draft
+    stored = httpx.get(f"{base}/api/kbs/default").json()
+    assert stored["version"] == r.json()["version"]
+    assert stored["rules"][2][2]["angular"]["kp"] == 0.65  # theirs kept
+    assert stored["rules"][0][0]["linear"]["kd"] == 0.05
+    assert js(page, "window.__lab.editor.draft.rules[0][0].linear.kd") == 0.06  # mine kept
+    page.click("#conflict-copy")
+    page.wait_for_function("window.__lab.editor.kbId !== 'default'")
+    mine = httpx.get(f"{base}/api/kbs/{js(page, 'window.__lab.editor.kbId')}").json()
+    assert mine["rules"][0][0]["linear"]["kd"] == 0.06
+    assert log.errors == []
+
+
+def _cli_args(body: dict[str, Any]) -> list[str]:
+    """`expertpid compare` flags for the options of a request body that differ from the
+    defaults (the same RunOptions)."""
+    defaults = RunOptions()
+    args = []
+    for name, value in body.items():
+        if name not in RunOptions.model_fields or name == "controller" or value is None:
+            continue
+        if value == getattr(defaults, name) or (
+            isinstance(value, list) and tuple(value) == getattr(defaults, name)
+        ):
+            continue
+        text = ",".join(repr(v) for v in value) if isinstance(value, list) else repr(value)
+        args += [flag_of(name), text.strip("'")]
+    return args
+
+
+def test_compare_shows_the_clis_three_rows(lab: tuple[Any, Any, str], tmp_path: Path) -> None:
+    page, log, _base = lab
+    page.click("#compare")
+    page.wait_for_function("document.querySelectorAll('#metrics tr[data-controller]').length === 3")
+    body = js(page, "window.__lab.compare.request")
+    shown = js(page, "window.__lab.compare.result.metrics")
+    kb_file = tmp_path / "draft.json"
+    kb_file.write_text(json.dumps(body["kb"]))
+    exe = Path(sys.executable).with_name("expertpid")
+    out = subprocess.run([str(exe), "compare", "--json", "--kb", str(kb_file), *_cli_args(body)],
+                         capture_output=True, text=True, check=False)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    assert shown == json.loads(out.stdout)
+    rows = js(
+        page,
+        """[...document.querySelectorAll('#metrics tr[data-controller]')]
+        .map(r => [r.dataset.controller,
+                   r.querySelector('td[data-key=average_deviation_m]').textContent])""",
+    )
+    assert [r[0] for r in rows] == ["pid", "expert", "expert-smooth"]
+    for name, text in rows:
+        assert float(text) == pytest.approx(shown[name]["average_deviation_m"], rel=1e-3)
+    assert js(page, "Object.keys(window.__lab.compare.result.trajectories).length") == 4
+    assert log.errors == []
+    assert log.foreign() == []
