@@ -68,9 +68,14 @@ def test_the_3d_view_renders_in_its_frame(lab: tuple[Any, Any, str]) -> None:
     page, log, base = lab
     if not httpx.get(base + "/api/page").json()["viewer"]:
         pytest.skip("this server has no 3D view (viser not installed)")
-    frame = page.frame_locator("#viewer")
-    frame.locator("canvas").first.wait_for(state="visible")
-    assert "Connected" in frame.locator("body").inner_text()
+    page.wait_for_function("document.getElementById('viewer').src.includes('/viser/')")
+    frame = page.locator("#viewer").element_handle().content_frame()
+    assert frame is not None and f"/viser/{js(page, 'window.__lab.session.id')}/" in frame.url
+    # The scene's canvas (viser also keeps small helper canvases), and its panel.
+    frame.wait_for_function(
+        "[...document.querySelectorAll('canvas')].some(c => c.width > 300 && c.height > 200)"
+    )
+    frame.wait_for_function("document.body.innerText.includes('Simulation')")
     assert log.foreign() == []
 
 
