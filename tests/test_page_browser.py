@@ -59,6 +59,19 @@ def test_the_page_loads_cleanly_with_labelled_inputs(lab: tuple[Any, Any, str]) 
     assert unlabelled == []
     session = js(page, "window.__lab.session.id")
     assert js(page, "localStorage.getItem('expertpid.session')") == session
+    # Laptop and projector sizes: nothing wider than the window (the grid scrolls inside).
+    for width, height in ((1280, 800), (1920, 1080)):
+        page.set_viewport_size({"width": width, "height": height})
+        page.wait_for_function(f"window.innerWidth === {width}")
+        assert js(page, "document.documentElement.scrollWidth") <= width
+    page.set_viewport_size({"width": 1280, "height": 800})
+    # From the keyboard: Tab walks the editor's controls in order; a grid field takes focus.
+    page.focus("#kb-name")
+    page.keyboard.press("Tab")
+    assert js(page, "document.activeElement.id") == "apply"
+    page.focus('#grid input[data-path="rules[0][0].angular.kp"]')
+    page.keyboard.press("Tab")
+    assert js(page, "document.activeElement.dataset.path") == "rules[0][0].angular.ki"
     assert log.errors == []
     assert log.rejected == []  # no request of a fresh load fails
     assert log.foreign() == []
