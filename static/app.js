@@ -126,6 +126,7 @@ class Lab {
   /** PATCH the session; problems naming one of `fields` are shown in the bar. */
   async patch(body, fields) {
     const r = await call("PATCH", `/api/sessions/${this.session.id}`, body);
+    this.lastProblems = r.problems;
     if (!r.ok) {
       this.message(`Not changed: ${r.problems.join("; ")}`, true);
       const fresh = await call("GET", `/api/sessions/${this.session.id}`);

@@ -143,6 +143,11 @@ export class Editor {
         input.addEventListener("input", () => {
           c[ch][g] = input.value === "" ? null : Number(input.value);
           this.clearProblem(input);
+          // A gain typed in is no longer one reconstructed for the paper's lost value.
+          if (c.inferred?.includes(`${ch}.${g}`)) {
+            c.inferred = c.inferred.filter((k) => k !== `${ch}.${g}`);
+            input.classList.remove("inferred");
+          }
         });
         gains.append(input);
       }
@@ -212,7 +217,9 @@ export class Editor {
     for (const p of problems) {
       let [path, reason] = splitProblem(p);
       if (prefix && path.startsWith(prefix)) path = path.slice(prefix.length);
-      const field = path && document.querySelector(`#grid [data-path="${CSS.escape(path)}"], .editor [data-path="${CSS.escape(path)}"]`);
+      // A problem of a whole list (distance_thresholds_m: must ascend) marks its first field.
+      const field = path && (document.querySelector(`.editor [data-path="${CSS.escape(path)}"]`)
+        || document.querySelector(`.editor [data-path^="${CSS.escape(path)}["], .editor [data-path^="${CSS.escape(path)}."]`));
       if (!field) { rest.push(p); continue; }
       field.setAttribute("aria-invalid", "true");
       const msg = el("span", { class: "problem", "data-for": path, role: "alert", text: `${path}: ${reason}` });
@@ -338,12 +345,14 @@ export class Editor {
     const bands = { distance_band_m: Number($("distance-band").value || 0), angle_band_deg: Number($("angle-band").value || 0) };
     if (patch && this.lab.session) {
       const w = Number($("window").value);
-      await this.lab.patch({ ...bands, ...(w > 0 ? { window_s: w } : {}) }, ["distance_band_m", "angle_band_deg", "window_s"]);
+      const r = await this.lab.patch({ ...bands, ...(w > 0 ? { window_s: w } : {}) }, ["distance_band_m", "angle_band_deg", "window_s"]);
+      if (!r) this.showProblems(this.lab.lastProblems ?? []);
     }
     const r = await call("POST", "/api/smoothing", { kb: this.draft, ...bands });
     const table = $("cubics");
     if (!r.ok) {
-      table.replaceChildren(el("caption", { class: "problem", text: r.problems.join("; ") }));
+      const rest = this.showProblems(r.problems, "kb.");
+      table.replaceChildren(el("caption", { class: "problem", text: rest.join("; ") || "see the marked fields" }));
       return;
     }
     const rows = [el("tr", {}, ...["boundary", "a", "b", "c", "d"].map((h) => el("th", { scope: "col", text: h })))];

@@ -302,6 +302,9 @@ def test_the_openapi_schema_lists_the_whole_api_with_examples(client: TestClient
         ("GET", "/api/sessions/{session_id}/log.mcap"),
         ("GET", "/api/live/stats"),
         ("GET", "/viser/{session_id}/"),
+        ("POST", "/api/compare"),
+        ("POST", "/api/sweep"),
+        ("POST", "/api/smoothing"),
     }
     put = spec["paths"]["/api/kbs/{kb_id}"]["put"]
     assert {"412", "428", "422", "404"} <= set(put["responses"])
