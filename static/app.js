@@ -8,6 +8,7 @@ import { Plots } from "./plots.js";
 
 const $ = (id) => document.getElementById(id);
 const STORE_KEY = "expertpid.session";
+const CSV_KEY = "expertpid.csv";
 
 class Lab {
   constructor() {
@@ -15,7 +16,7 @@ class Lab {
     this.ws = null;
     this.frames = 0;
     this.lastFrame = null;
-    this.csv = null;
+    try { this.csv = JSON.parse(localStorage.getItem(CSV_KEY)); } catch { this.csv = null; }
     this.editor = new Editor(this);
     this.plots = new Plots(this);
     this.compare = new Compare(this);
@@ -110,6 +111,8 @@ class Lab {
       const r = await call("PUT", `/api/sessions/${this.session.id}/scenario?name=${encodeURIComponent(name)}`, text, { "Content-Type": "text/csv" });
       if (!r.ok) { this.message(r.problems.join("; "), true); return; }
       this.csv = { session: this.session.id, name, text };
+      // Kept for Compare after a reload (the server does not give the upload back).
+      try { localStorage.setItem(CSV_KEY, JSON.stringify(this.csv)); } catch { /* too large */ }
       this.message(`Scenario: ${name}`);
       this.sessionChanged(r.data);
     });

@@ -40,14 +40,22 @@ export class Compare {
     const s = { ...(this.lab.session?.settings ?? {}) };
     for (const k of ["kb_id", "kb_version", "real_time_factor", "controller"]) delete s[k];
     const body = { ...s, kb: this.lab.editor.draft };
-    if (this.lab.csv && String(s.scenario).endsWith(".csv")) body.scenario_csv = this.lab.csv.text;
-    else if (String(s.scenario).endsWith(".csv")) body.scenario = "rear";
+    if (String(s.scenario).endsWith(".csv")) {
+      const csv = this.lab.csv;
+      if (!csv || csv.session !== this.lab.session.id || csv.name !== s.scenario) return null;
+      body.scenario_csv = csv.text;
+    }
     return body;
   }
 
+  noCsv() {
+    this.status(`The scenario ${this.lab.session?.settings.scenario} was uploaded elsewhere: choose its CSV file in the bar again to compare on it`, true);
+  }
+
   async compare() {
-    this.status("Comparing…");
     const body = this.body();
+    if (!body) { this.noCsv(); return; }
+    this.status("Comparing…");
     const r = await call("POST", "/api/compare", body);
     if (!r.ok) {
       const rest = this.lab.editor.showProblems(r.problems, "kb.");
@@ -130,8 +138,9 @@ export class Compare {
   }
 
   async sweep() {
-    this.status("Sweeping…");
     const body = this.body();
+    if (!body) { this.noCsv(); return; }
+    this.status("Sweeping…");
     body.scales = [1, 2, 4, 6];
     body.speeds = [0.4, 0.6, 0.8, 1.0];
     const r = await call("POST", "/api/sweep", body);

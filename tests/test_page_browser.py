@@ -224,3 +224,57 @@ def test_compare_shows_the_clis_three_rows(lab: tuple[Any, Any, str], tmp_path: 
     assert js(page, "Object.keys(window.__lab.compare.result.trajectories).length") == 4
     assert log.errors == []
     assert log.foreign() == []
+
+
+def test_versions_compare_and_restore(lab: tuple[Any, Any, str]) -> None:
+    page, log, base = lab
+    page.select_option("#kb-select", "default")
+    page.click("#kb-load")
+    page.wait_for_function(
+        "window.__lab.editor.kbId === 'default' && window.__lab.editor.version === 2"
+    )
+    page.click("#versions-panel summary")
+    page.select_option("#version-select", "1")
+    page.click("#version-compare")
+    diff = page.locator("#version-diff")
+    diff.get_by_text("1 change(s)").wait_for()
+    assert "cell 3,3" in diff.inner_text() and "angular.kp" in diff.inner_text()
+    v1 = httpx.get(f"{base}/api/kbs/default/versions/1").json()["document"]
+    page.click("#version-restore")
+    page.wait_for_function("window.__lab.editor.version === 3")
+    now = httpx.get(f"{base}/api/kbs/default").json()
+    assert now["rules"] == v1["rules"]
+    assert js(page, "window.__lab.editor.draft.rules") == v1["rules"]
+    assert log.errors == []
+
+
+def test_export_and_import_the_draft(lab: tuple[Any, Any, str], tmp_path: Path) -> None:
+    page, log, _base = lab
+    with page.expect_download() as download:
+        page.click("#export")
+    exported = json.loads(Path(download.value.path()).read_text())
+    assert exported == js(page, "window.__lab.editor.draft")
+    exported["name"] = "Imported"
+    exported["rules"][1][1]["linear"]["kp"] = 0.21
+    path = tmp_path / "imported.json"
+    path.write_text(json.dumps(exported))
+    page.set_input_files("#import", str(path))
+    page.wait_for_function("window.__lab.editor.draft.name === 'Imported'")
+    assert page.input_value('#grid input[data-path="rules[1][1].linear.kp"]') == "0.21"
+    assert page.input_value("#kb-name") == "Imported"
+    assert log.errors == []
+
+
+def test_an_uploaded_csv_is_the_scenario_of_the_session_and_of_compare(
+    lab: tuple[Any, Any, str], tmp_path: Path
+) -> None:
+    page, log, _base = lab
+    path = tmp_path / "flight.csv"
+    path.write_text("t,x,y\n0,1,0\n4,2,1\n8,2,3\n")
+    page.set_input_files("#scenario-file", str(path))
+    page.wait_for_function("window.__lab.session.settings.scenario === 'flight.csv'")
+    assert page.input_value("#scenario") == "csv"
+    page.click("#compare")
+    page.wait_for_function("window.__lab.compare.result.scenario === 'flight.csv'")
+    assert js(page, "window.__lab.compare.request.scenario_csv") == path.read_text()
+    assert log.errors == []
