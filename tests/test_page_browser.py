@@ -112,9 +112,11 @@ def test_an_applied_gain_reaches_the_session_and_its_plot(lab: tuple[Any, Any, s
     page.select_option("#controller", "expert")  # no blending: the gains are the cell's own
     page.wait_for_function("window.__lab.session.settings.controller === 'expert'")
     sid = js(page, "window.__lab.session.id")
-    if js(page, "window.__lab.session.state") != "running":
-        page.click("#reset")
-        page.click("#start")
+    # From t = 0, so that the run does not reach its end (20 s) before the check.
+    page.click("#reset")
+    page.wait_for_function("window.__lab.session.t < 1")
+    page.click("#start")
+    page.wait_for_function("window.__lab.session.state === 'running'")
     for field in page.locator('#grid input[data-path$=".linear.kp"]').all():
         field.fill("0.77")
     page.click("#apply")
