@@ -78,6 +78,7 @@ def test_compare_defaults_are_the_cli_defaults(client: TestClient) -> None:
         ({"scenario": "elsewhere"}, "scenario: "),
         ({"no_such_option": 1}, "no_such_option: "),
         ({"trajectory_points": 10**6}, "trajectory_points: "),
+        ({"scales": [1, 2]}, "scales: "),  # a sweep's field, not compare's
         ({"scenario_csv": "t,x,y\n0,1,0\n0,2,0\n"}, "scenario_csv: "),
         ({"kb": {**edited_draft(), "distance_thresholds_m": [5.0, 3.0]}}, "kb."),
     ],

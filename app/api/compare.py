@@ -38,7 +38,8 @@ MAX_TRAJECTORY_PERIODS = 1_000_000
 MAX_SWEEP_PERIODS = 30_000_000
 """Control periods of one sweep, all runs together (about 3 s of the batch engine)."""
 DEFAULT_TRAJECTORY_POINTS = 800
-EXTRA_FIELDS = ("kb", "scenario_csv", "trajectory_points", "scales", "speeds")
+COMPARE_EXTRA = ("kb", "scenario_csv", "trajectory_points")
+SWEEP_EXTRA = ("kb", "scenario_csv", "scales", "speeds")
 _FIELD_OF_FLAG = {flag_of(name): name for name in RunOptions.model_fields}
 
 
@@ -102,9 +103,12 @@ def _body(raw: bytes) -> dict[str, Any]:
     return data
 
 
-def _inputs(data: dict[str, Any]) -> tuple[RunOptions, Any, Any, KnowledgeBaseDocument]:
-    """Options, rule table, target and document of a body; ApiError naming each bad field."""
-    fields = {k: v for k, v in data.items() if k not in EXTRA_FIELDS}
+def _inputs(
+    data: dict[str, Any], extra: tuple[str, ...]
+) -> tuple[RunOptions, Any, Any, KnowledgeBaseDocument]:
+    """Options, rule table, target and document of a body whose fields are RunOptions' and
+    `extra`; ApiError naming each bad field (an unknown one too)."""
+    fields = {k: v for k, v in data.items() if k not in extra}
     problems: list[str] = []
     options = None
     try:
@@ -183,7 +187,7 @@ def _trajectories(cases: list[Any], points: int) -> dict[str, Any]:
 
 
 def _compare(data: dict[str, Any]) -> dict[str, Any]:
-    options, table, target, doc = _inputs(data)
+    options, table, target, doc = _inputs(data, COMPARE_EXTRA)
     points = data.get("trajectory_points", DEFAULT_TRAJECTORY_POINTS)
     if type(points) is not int or not 0 <= points <= MAX_TRAJECTORY_POINTS:
         raise ApiError(
@@ -222,7 +226,7 @@ def _values(data: dict[str, Any], key: str, field: str, default: list[float]) ->
 def _sweep(data: dict[str, Any]) -> dict[str, Any]:
     from app.sweep import CHECKS, run_sweep
 
-    options, table, target, doc = _inputs(data)
+    options, table, target, doc = _inputs(data, SWEEP_EXTRA)
     scales = _values(data, "scales", "command_scale", [1, 2, 3, 4, 5, 6, 8])
     speeds = _values(data, "speeds", "speed_max_m_s", [0.4, 0.6, 0.8, 1.0])
     try:
