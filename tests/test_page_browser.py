@@ -104,6 +104,10 @@ def test_a_rule_switch_is_marked_on_the_plot(lab: tuple[Any, Any, str]) -> None:
     t = js(page, "window.__lab.charts.u.data[0]")
     assert t[0] <= mark["t"] <= t[-1]  # on the plotted time axis
     assert js(page, "window.__lab.charts.u.data.length") == 5  # applied and unsmoothed
+    # The cell in force is lit in the grid: the one of the newest frame's rule.
+    page.wait_for_function("""(() => {
+        const r = window.__lab.lastFrame.rule.index, lit = document.querySelector('#grid td.lit');
+        return lit && lit.dataset.cell === `${Math.floor(r / 3)},${r % 3}`; })()""")
     assert log.errors == []
 
 
