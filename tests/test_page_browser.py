@@ -284,3 +284,26 @@ def test_an_uploaded_csv_is_the_scenario_of_the_session_and_of_compare(
     page.wait_for_function("window.__lab.compare.result.scenario === 'flight.csv'")
     assert js(page, "window.__lab.compare.request.scenario_csv") == path.read_text()
     assert log.errors == []
+
+
+def test_rows_and_columns_added_and_removed_apply_cleanly(lab: tuple[Any, Any, str]) -> None:
+    page, log, base = lab
+    page.select_option("#kb-select", "default")
+    page.click("#kb-load")
+    page.wait_for_function("window.__lab.editor.kbId === 'default'")
+    page.click("#add-row")
+    page.click("#add-col")
+    assert js(page, "document.querySelectorAll('#grid td').length") == 16
+    page.click("#apply")
+    page.wait_for_function("document.getElementById('kb-status').textContent.startsWith('Applied')")
+    sid = js(page, "window.__lab.session.id")
+    first = httpx.get(f"{base}/api/sessions/{sid}").json()["kb"]["sha256"]
+    assert first
+    page.get_by_label("remove row 2").click()
+    page.get_by_label("remove column 1").click()
+    assert js(page, "document.querySelectorAll('#grid td').length") == 9
+    assert js(page, "window.__lab.editor.draft.distance_thresholds_m.length") == 2
+    page.click("#apply")
+    page.wait_for_function(f"window.__lab.session.kb.sha256 !== '{first}'")
+    assert js(page, "document.getElementById('kb-status').textContent").startswith("Applied")
+    assert log.errors == []
