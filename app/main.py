@@ -15,12 +15,13 @@ from anyio import CapacityLimiter, to_thread
 from fastapi import APIRouter, FastAPI
 from pydantic import BaseModel
 
-from app.api import health, kbs, sessions
+from app.api import compare, health, kbs, sessions
 from app.errors import StrictJSONResponse, install_error_handlers
 from app.live.loop import TickLoop
 from app.live.sessions import SessionManager, UnknownSession
 from app.live.telemetry import TelemetryHub
 from app.middleware import BodySizeLimit, HeadAsGet
+from app.page import install_page
 from app.schemas import KnowledgeBaseWrite
 from app.settings import Settings
 from kb.store import KnowledgeBaseStore
@@ -137,6 +138,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(sessions.stats_router)
     if settings.scene_view and (viewer := _viewer_router(app)) is not None:
         app.include_router(viewer)
+    app.include_router(compare.router)
+    install_page(app)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
     app.add_middleware(HeadAsGet)
     return app
