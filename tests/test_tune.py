@@ -150,3 +150,16 @@ def test_weights_are_parsed_and_checked():
     ref = np.array([0.1, 0.2, 0.01, 10.0, 0.05])
     assert score(ref[None], ref, w)[0] == pytest.approx(1.0)
     assert json.dumps(dataclasses.asdict(w))
+
+
+def test_the_report_has_its_tables_plots_held_out_check_and_pid_baseline(capsys, tmp_path):
+    rep = tmp_path / "report"
+    code, out, _ = cli(capsys, "--scenarios", "rear,random", "--budget", "20", "--duration", "5",
+                       "--held-out-seeds", "1", "--report", str(rep))  # fmt: skip
+    assert code == 0 and "report:" in out
+    text = (rep / "README.md").read_text()
+    for png in ("convergence.png", "trajectories.png", "gains.png"):
+        assert (rep / png).stat().st_size > 1000
+        assert f"]({png})" in text
+    assert "held-out seeds: random:1" in text and "held-out scenarios: line:0" in text
+    assert "PID, tuned" in text and "| near-ahead |" in text and "optimiser's share" in text
