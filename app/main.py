@@ -11,11 +11,12 @@ from anyio import CapacityLimiter, to_thread
 from fastapi import FastAPI
 from pydantic import BaseModel
 
-from app.api import health, kbs
+from app.api import health, kbs, tune
 from app.errors import StrictJSONResponse, install_error_handlers
 from app.middleware import BodySizeLimit, HeadAsGet
 from app.schemas import KnowledgeBaseWrite
 from app.settings import Settings
+from app.tune.jobs import TuneJobs
 from kb.store import KnowledgeBaseStore
 
 DESCRIPTION = """\
@@ -39,8 +40,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             await to_thread.run_sync(store.migrate)
             app.state.store = store
             app.state.validation_limiter = CapacityLimiter(settings.validation_threads)
+            app.state.tune_jobs = TuneJobs(settings.tune_max_jobs)
             yield
         finally:
+            jobs = getattr(app.state, "tune_jobs", None)
+            if jobs is not None:
+                await to_thread.run_sync(jobs.shutdown)
             store.close()
 
     app = FastAPI(
@@ -56,6 +61,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     install_error_handlers(app)
     app.include_router(health.router)
     app.include_router(kbs.router)
+    app.include_router(tune.router)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
     app.add_middleware(HeadAsGet)
     return app

@@ -63,6 +63,15 @@ class Settings(BaseSettings):
     db_busy_timeout_s: float = Field(
         10.0, gt=0, description="how long a write waits for another writer's lock (SQLite)"
     )
+    tune_max_jobs: int = Field(
+        1, ge=1, le=64, description="tuning jobs running at once (POST /api/tune; one per client)"
+    )
+    tune_max_budget: int = Field(
+        5_000, ge=2, le=1_000_000, description="largest budget of a tuning job, in evaluations"
+    )
+    tune_max_robot_steps: float = Field(
+        1e8, gt=0, description="largest work of a tuning job: budget x cases x control periods"
+    )
     log_level: Literal["critical", "error", "warning", "info", "debug", "trace"] = Field(
         "info", description="uvicorn's log level"
     )

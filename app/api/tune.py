@@ -1,0 +1,244 @@
+"""Tuning jobs over REST: `POST /api/tune` starts one (202 with its id and Location), `GET
+/api/tune/{id}` polls its progress and result, `DELETE /api/tune/{id}` (or `POST
+.../cancel`) cancels it, keeping the best found so far, `GET /api/tune/{id}/report` is its
+report (Markdown; the plots under `.../report/{name}.png`). The search runs in a worker thread
+(app.tune.jobs); one job at a time per client address, EXPERTPID_TUNE_MAX_JOBS at once."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Annotated, Any, Literal
+
+from anyio import to_thread
+from fastapi import APIRouter, Request, Response
+from fastapi.responses import FileResponse, PlainTextResponse
+from pydantic import BaseModel, ConfigDict, Field
+
+from app.api.deps import Store, quote_etag
+from app.errors import BODY_RESPONSES, COMMON_RESPONSES, ApiError, Problem
+from app.tune.jobs import Busy, Job, TuneJobs
+from app.tune.objective import Weights
+from app.tune.search import TuneResult, TuneSpec, search_cases
+from kb.store import NotFound
+from sim.scenarios import RunSpec
+from sim.target import BUILTIN
+
+router = APIRouter(prefix="/api/tune", tags=["tuning"], responses=COMMON_RESPONSES)
+JOB_NOT_FOUND: dict[int | str, dict[str, Any]] = {
+    404: {"model": Problem, "description": "No such tuning job (or knowledge base)"}
+}
+START_RESPONSES: dict[int | str, dict[str, Any]] = {
+    **JOB_NOT_FOUND,
+    **BODY_RESPONSES,
+    409: {"model": Problem, "description": "This client's previous job is still running"},
+    429: {"model": Problem, "description": "The server runs as many jobs as it may at once"},
+}
+
+Weight = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
+_W = Weights()
+Scenario = Literal["rear", "random", "line", "circle", "lateral"]
+REPORT_FILES = ("convergence.png", "trajectories.png", "gains.png")
+
+
+class ObjectiveWeights(BaseModel):
+    """Weights of the objective's terms (app.tune.objective), each finite and >= 0."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)
+    average: Weight = _W.average
+    overshoot: Weight = _W.overshoot
+    steady: Weight = _W.steady
+    time: Weight = _W.time
+    jump: Weight = _W.jump
+
+
+class TuneRequest(BaseModel):
+    """A tuning job: what `expertpid tune` takes, for a knowledge base of the library."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)
+    kb: str = Field("default", min_length=1, max_length=64, description="library id to tune")
+    scenarios: list[Scenario] = Field(
+        default_factory=lambda: list[Scenario](["rear", "random"]),
+        min_length=1,
+        max_length=len(BUILTIN),
+    )
+    seeds: int = Field(1, ge=1, le=100)
+    budget: int = Field(300, ge=2, description="candidate evaluations")
+    objective: ObjectiveWeights = Field(default_factory=ObjectiveWeights)
+    tune: Literal["gains", "gains+thresholds"] = "gains"
+    controller: Literal["expert-smooth", "pid"] = "expert-smooth"
+    seed: int = Field(0, ge=0, lt=2**32)
+    popsize: int | None = Field(None, ge=2, le=1000)
+    duration_s: float = Field(20.0, gt=0.0, le=120.0)
+    store: bool = Field(False, description="store the result as a new version of `kb`")
+    report: bool = Field(False, description="write a report (held-out check, plots)")
+    baseline: bool = Field(False, description="in the report, the PID tuned with the same budget")
+
+
+def get_jobs(request: Request) -> TuneJobs:
+    jobs: TuneJobs = request.app.state.tune_jobs
+    return jobs
+
+
+def _spec(body: TuneRequest, max_budget: int, max_steps: float) -> TuneSpec:
+    if body.budget > max_budget:
+        raise ApiError(422, [f"budget: at most {max_budget} on this server (got {body.budget})"])
+    if len(set(body.scenarios)) != len(body.scenarios):
+        raise ApiError(422, ["scenarios: each scenario once"])
+    if body.controller == "pid" and body.tune != "gains":
+        raise ApiError(422, ["tune: the fixed-gain PID has no thresholds; use gains"])
+    if body.controller == "pid" and body.store:
+        raise ApiError(422, ["store: a fixed-gain PID is not stored as a version of a rule table"])
+    try:
+        weights = Weights(**body.objective.model_dump())
+    except ValueError as exc:
+        raise ApiError(422, [f"objective: {exc}"]) from None
+    spec = TuneSpec(scenarios=tuple(body.scenarios), seeds=body.seeds, budget=body.budget,
+                    weights=weights, mode=body.tune, controller=body.controller, seed=body.seed,
+                    popsize=body.popsize,
+                    base=dataclasses.replace(RunSpec(), duration_s=body.duration_s))  # fmt: skip
+    try:
+        spec.validate()
+    except ValueError as exc:
+        raise ApiError(422, [str(exc)]) from None
+    n_seeded = sum(body.seeds if s == "random" else 1 for s in body.scenarios)
+    work = body.budget * n_seeded * body.duration_s / spec.base.dt_s
+    if work > max_steps:
+        raise ApiError(422, [f"budget: {work:.3g} robot-steps (budget x cases x periods); at "
+                             f"most {max_steps:.3g} on this server"])  # fmt: skip
+    return spec
+
+
+def _summary(result: TuneResult, doc: Any, stored: Any) -> dict[str, Any]:
+    def finite(v: float) -> float | None:
+        return float(v) if math.isfinite(v) else None
+
+    return {
+        "objective_before": finite(result.start_objective),
+        "objective_after": finite(result.objective),
+        "evaluations": result.evaluations,
+        "generations": result.generations,
+        "stopped": result.stop_reason,
+        "wall_s": round(result.wall_s, 3),
+        "optimiser_share": round(result.optimiser_share, 4),
+        "document": doc.model_dump(mode="json"),
+        "stored": None
+        if stored is None
+        else {
+            "id": stored.id,
+            "version": stored.version,
+            "etag": quote_etag(stored.etag),
+        },
+    }
+
+
+@router.post("", status_code=202, summary="start a tuning job", responses=START_RESPONSES)
+async def start_tune(body: TuneRequest, request: Request, response: Response,
+                     store: Store) -> dict[str, Any]:  # fmt: skip
+    settings = request.app.state.settings
+    spec = _spec(body, settings.tune_max_budget, settings.tune_max_robot_steps)
+    try:
+        stored = await to_thread.run_sync(lambda: store.get(body.kb))
+    except NotFound:
+        raise ApiError(404, [f"kb: no knowledge base {body.kb!r}"]) from None
+    table = stored.document.to_table()
+    await to_thread.run_sync(lambda: search_cases(spec, table, "expert-smooth"))  # compiles
+
+    def work(job: Job, on_progress: Any) -> tuple[TuneResult, dict[str, Any]]:
+        from app.tune.output import tuned_document
+        from app.tune.search import tune
+
+        label = f"library {body.kb} version {stored.version}"
+        result = tune(spec, table, on_progress=on_progress, should_stop=job.cancel.is_set)
+        doc = tuned_document(stored.document, result, label)
+        saved = None
+        if body.store and not job.cancel.is_set():
+            saved = store.update(body.kb, lambda _c: doc, frozenset({stored.etag}), "replace")
+        if job.report_dir is not None and not job.cancel.is_set():
+            from app.tune.report import write_report
+
+            baseline = None
+            if body.baseline and spec.controller != "pid":
+                pid = dataclasses.replace(spec, controller="pid", mode="gains")
+                baseline = tune(pid, table, should_stop=job.cancel.is_set)
+            write_report(job.report_dir, stored.document, result, baseline)
+        return result, _summary(result, doc, saved)
+
+    client = request.client.host if request.client else "unknown"
+    try:
+        job = get_jobs(request).start(client, spec.budget, work, body.report)
+    except Busy as exc:
+        status = 409 if exc.per_client else 429
+        raise ApiError(status, [f"(request): {exc.reason}"], headers={"Retry-After": "5"}) from None
+    response.headers["Location"] = f"/api/tune/{job.id}"
+    return job.snapshot()
+
+
+def _job(request: Request, job_id: str) -> Job:
+    job = get_jobs(request).get(job_id)
+    if job is None:
+        raise ApiError(404, [f"id: no tuning job {job_id!r}"])
+    return job
+
+
+@router.get(
+    "/{job_id}",
+    summary="a tuning job's progress, and its result when done",
+    responses=JOB_NOT_FOUND,
+)
+async def get_tune(job_id: str, request: Request) -> dict[str, Any]:
+    return _job(request, job_id).snapshot()
+
+
+@router.delete(
+    "/{job_id}",
+    status_code=202,
+    summary="cancel a tuning job (keeps its best)",
+    responses=JOB_NOT_FOUND,
+)
+async def delete_tune(job_id: str, request: Request) -> dict[str, Any]:
+    _job(request, job_id)
+    job = get_jobs(request).cancel(job_id)
+    assert job is not None
+    return job.snapshot()
+
+
+@router.post(
+    "/{job_id}/cancel", status_code=202, summary="cancel a tuning job", responses=JOB_NOT_FOUND
+)
+async def cancel_tune(job_id: str, request: Request) -> dict[str, Any]:
+    return await delete_tune(job_id, request)
+
+
+@router.get(
+    "/{job_id}/report",
+    summary="the job's report (Markdown)",
+    responses={
+        **JOB_NOT_FOUND,
+        409: {"model": Problem, "description": "Not done yet"},
+        200: {"content": {"text/markdown": {"schema": {"type": "string"}}}},
+    },
+)
+async def get_report(job_id: str, request: Request) -> Response:
+    job = _job(request, job_id)
+    if job.report_dir is None:
+        raise ApiError(404, ["report: this job was started without report: true"])
+    if job.state != "done":
+        raise ApiError(409, [f"report: the job is {job.state}; its report comes when it is done"])
+    text = (job.report_dir / "README.md").read_text(encoding="utf-8")
+    return PlainTextResponse(text, media_type="text/markdown; charset=utf-8")
+
+
+@router.get(
+    "/{job_id}/report/{name}",
+    summary="a plot of the job's report",
+    responses={
+        **JOB_NOT_FOUND,
+        200: {"content": {"image/png": {"schema": {"type": "string", "format": "binary"}}}},
+    },
+)
+async def get_report_file(job_id: str, name: str, request: Request) -> Response:
+    job = _job(request, job_id)
+    if name not in REPORT_FILES or job.report_dir is None or job.state != "done":
+        raise ApiError(404, [f"name: no {name!r} in this job's report"])
+    return FileResponse(job.report_dir / name, media_type="image/png")

@@ -1,0 +1,126 @@
+"""Tuning over REST: a job's lifecycle (202 and its id, polling, the result stored as a new
+version, its report), cancelling keeps the best so far, one job per client and a bounded
+number per server, and every bad input a 4xx naming the field with nothing stored."""
+
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+
+from app.main import create_app
+from app.settings import Settings
+from app.tune.jobs import Busy, TuneJobs
+
+
+@pytest.fixture
+def client(tmp_path: Path) -> Iterator[TestClient]:
+    app = create_app(Settings(db_url=f"sqlite:///{tmp_path / 'lib.db'}", data_dir=tmp_path))
+    with TestClient(app) as c:
+        yield c
+
+
+def wait(client: TestClient, job_id: str) -> dict:
+    job = client.app.state.tune_jobs.get(job_id)
+    job.thread.join(120)
+    r = client.get(f"/api/tune/{job_id}")
+    assert r.status_code == 200
+    return r.json()
+
+
+SMALL = {"scenarios": ["rear"], "budget": 20, "duration_s": 4.0}
+
+
+def test_a_job_runs_stores_a_version_and_has_a_report(client: TestClient) -> None:
+    r = client.post("/api/tune", json={**SMALL, "store": True, "report": True})
+    assert r.status_code == 202
+    job_id = r.json()["id"]
+    assert r.headers["location"] == f"/api/tune/{job_id}"
+    assert r.json()["state"] in ("queued", "running")
+    done = wait(client, job_id)
+    assert done["state"] == "done" and done["evaluations"] <= 20
+    result = done["result"]
+    assert result["objective_after"] <= result["objective_before"]
+    assert result["stored"]["version"] == 2
+    versions = client.get("/api/kbs/default/versions").json()["items"]
+    assert [v["version"] for v in versions] == [1, 2]
+    assert client.get("/api/kbs/default").json()["notes"].startswith('{"kind":"expertpid-tune/1"')
+    report = client.get(f"/api/tune/{job_id}/report")
+    assert report.status_code == 200 and report.text.startswith("# Tuning report")
+    png = client.get(f"/api/tune/{job_id}/report/convergence.png")
+    assert png.status_code == 200 and png.content[:4] == b"\x89PNG"
+    assert client.get(f"/api/tune/{job_id}/report/../../etc").status_code == 404
+
+
+def test_cancel_keeps_the_best_so_far_and_one_job_per_client(client: TestClient) -> None:
+    r = client.post("/api/tune", json={"scenarios": ["rear"], "budget": 5000, "duration_s": 20})
+    assert r.status_code == 202
+    job_id = r.json()["id"]
+    second = client.post("/api/tune", json=SMALL)
+    assert second.status_code == 409
+    assert "one tuning job at a time per client" in second.json()["problems"][0]
+    assert client.delete(f"/api/tune/{job_id}").status_code == 202
+    done = wait(client, job_id)
+    assert done["state"] == "cancelled"
+    assert done["result"]["stopped"] == "cancelled"
+    assert done["result"]["stored"] is None
+    assert len(client.get("/api/kbs/default/versions").json()["items"]) == 1
+    assert client.post(f"/api/tune/{job_id}/cancel").status_code == 202
+    assert client.post("/api/tune", json=SMALL).status_code == 202  # the client may go on
+
+
+BAD = [
+    ({"scenarios": ["rear", "nowhere"]}, 422, "scenarios"),
+    ({"budget": 0}, 422, "budget"),
+    ({"budget": 10**7}, 422, "budget"),
+    ({"objective": {"time": -1}}, 422, "objective.time"),
+    ({"objective": {"speed": 1}}, 422, "objective.speed"),
+    ({"objective": {"average": 0, "overshoot": 0, "steady": 0, "time": 0, "jump": 0}}, 422,
+     "objective"),
+    ({"kb": "nope"}, 404, "kb"),
+    ({"controller": "pid", "tune": "gains+thresholds"}, 422, "tune"),
+    ({"controller": "pid", "store": True}, 422, "store"),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize(("body", "status", "field"), BAD)
+def test_bad_input_is_a_4xx_naming_the_field_and_stores_nothing(client: TestClient, body, status,
+                                                                 field) -> None:  # fmt: skip
+    r = client.post("/api/tune", json={**SMALL, "store": True, **body})
+    assert r.status_code == status
+    assert any(p.startswith(field) for p in r.json()["problems"]), r.json()
+    assert len(client.get("/api/kbs/default/versions").json()["items"]) == 1
+
+
+def test_a_nan_weight_is_refused(client: TestClient) -> None:
+    r = client.post("/api/tune", content=b'{"objective": {"time": NaN}, "budget": 4}',
+                    headers={"content-type": "application/json"})  # fmt: skip
+    assert 400 <= r.status_code < 500
+
+
+def test_an_unknown_job_is_404(client: TestClient) -> None:
+    assert client.get("/api/tune/nope").status_code == 404
+    assert client.delete("/api/tune/nope").status_code == 404
+
+
+def test_the_server_runs_a_bounded_number_of_jobs_at_once() -> None:
+    jobs = TuneJobs(max_running=2)
+    release = threading.Event()
+
+    def work(job, _progress):
+        release.wait(30)
+        raise RuntimeError("stopped by the test")
+
+    a = jobs.start("10.0.0.1", 2, work, False)
+    b = jobs.start("10.0.0.2", 2, work, False)
+    with pytest.raises(Busy, match="at most 2"):
+        jobs.start("10.0.0.3", 2, work, False)
+    with pytest.raises(Busy, match="per client"):
+        jobs.start("10.0.0.1", 2, work, False)
+    release.set()
+    for j in (a, b):
+        j.thread.join(10)
+        assert j.state == "failed" and "stopped by the test" in j.error
+    jobs.start("10.0.0.3", 2, lambda job, p: (_ for _ in ()).throw(RuntimeError("x")), False)
+    jobs.shutdown()
