@@ -286,6 +286,12 @@ def test_the_openapi_schema_lists_the_whole_api_with_examples(client: TestClient
         ("POST", "/api/kbs/{kb_id}/versions/{n}/restore"),
         ("GET", "/api/kbs/{kb_id}/export"),
         ("GET", "/api/kbs/{kb_id}/infer"),
+        ("POST", "/api/tune"),
+        ("GET", "/api/tune/{job_id}"),
+        ("DELETE", "/api/tune/{job_id}"),
+        ("POST", "/api/tune/{job_id}/cancel"),
+        ("GET", "/api/tune/{job_id}/report"),
+        ("GET", "/api/tune/{job_id}/report/{name}"),
     }
     put = spec["paths"]["/api/kbs/{kb_id}"]["put"]
     assert {"412", "428", "422", "404"} <= set(put["responses"])

@@ -163,3 +163,14 @@ def test_the_report_has_its_tables_plots_held_out_check_and_pid_baseline(capsys,
         assert f"]({png})" in text
     assert "held-out seeds: random:1" in text and "held-out scenarios: line:0" in text
     assert "PID, tuned" in text and "| near-ahead |" in text and "optimiser's share" in text
+
+
+def test_the_speed_figures_script_runs_at_a_small_scale(capsys):
+    from app.tune.bench import main as bench
+
+    assert bench(["--scale", "0.003", "--no-dask", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    t = out["target_local"]
+    assert t["cases"] == 20 and t["candidates"] >= 4 and 0 <= t["optimiser_share"] <= 1
+    assert {b["scenario"] for b in out["beat_table1_by_10pct"]} == {"rear", "random"}
+    assert "load" in t
