@@ -268,6 +268,21 @@ def tune(
 ) -> TuneResult:
     """Run the search; Ctrl-C (KeyboardInterrupt) or should_stop() ends it after the current
     generation with the best candidate found so far."""
+    from threadpoolctl import threadpool_limits
+
+    # CMA-ES's eigendecomposition (54 x 54) is 5-10x slower on a multithreaded BLAS that
+    # competes with the kernel's threads than on one thread (0.2 vs 1-6 ms measured).
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _tune(spec, table, evaluator_factory, on_progress, should_stop)
+
+
+def _tune(
+    spec: TuneSpec,
+    table: RuleTable,
+    evaluator_factory: Callable[[list[Case]], Evaluator],
+    on_progress: Callable[[Progress], None] | None,
+    should_stop: Callable[[], bool] | None,
+) -> TuneResult:
     import cma
 
     spec.validate()
