@@ -11,7 +11,7 @@ import pytest
 
 import kb
 from app.cli import main
-from app.tune.objective import Weights, objective_terms, parse_weights, score
+from app.tune.objective import Weights, case_terms, parse_weights, score
 from app.tune.output import read_provenance
 from app.tune.search import TuneSpec, search_cases, tune
 from kb.store import KnowledgeBaseStore
@@ -36,7 +36,7 @@ def test_the_tuned_table_beats_table_1_on_a_short_rear_case():
     assert result.evaluations <= 60
     # The objective reported is the one the engine measures for the tuned gains.
     cases, _ = search_cases(spec, table, "expert-smooth")
-    terms = objective_terms(evaluate_gains(cases, result.gains[None]))
+    terms = case_terms(evaluate_gains(cases, result.gains[None]))
     j = score(terms, result.reference_terms, spec.weights)[0]
     assert j == pytest.approx(result.objective, rel=1e-12)
 
@@ -97,7 +97,7 @@ BAD = [
     (["--objective", "time=-1"], "--objective: time"),
     (["--objective", "average=nan"], "--objective: average"),
     (["--objective", "speed=1"], "--objective"),
-    (["--objective", "average=0,overshoot=0,steady=0,time=0,jump=0"], "--objective"),
+    (["--objective", "average=0,overshoot=0,steady=0,time=0,jump=0,control=0"], "--objective"),
     (["--cluster", "tcp://127.0.0.1:9"], "--cluster"),
     (["--controller", "pid", "--tune", "gains+thresholds"], "--tune"),
 ]
@@ -147,8 +147,10 @@ def test_weights_are_parsed_and_checked():
         with pytest.raises(ValueError):
             parse_weights(text)
     w = Weights()
-    ref = np.array([0.1, 0.2, 0.01, 10.0, 0.05])
+    ref = np.array([[0.1, 0.2, 0.01, 10.0, 0.05, 0.1], [0.3, 0.1, 0.02, 5.0, 0.1, 0.2]])
     assert score(ref[None], ref, w)[0] == pytest.approx(1.0)
+    better = ref * np.array([1, 1, 1, 0.5, 1, 1])  # half the time cost on both cases
+    assert score(better[None], ref, w)[0] == pytest.approx(1 - 0.3 / 2 / sum(w.array()))
     assert json.dumps(dataclasses.asdict(w))
 
 

@@ -12,6 +12,7 @@ from fastapi.testclient import TestClient
 from app.main import create_app
 from app.settings import Settings
 from app.tune.jobs import Busy, TuneJobs
+from app.tune.objective import TERMS
 
 
 @pytest.fixture
@@ -76,8 +77,7 @@ BAD = [
     ({"budget": 10**7}, 422, "budget"),
     ({"objective": {"time": -1}}, 422, "objective.time"),
     ({"objective": {"speed": 1}}, 422, "objective.speed"),
-    ({"objective": {"average": 0, "overshoot": 0, "steady": 0, "time": 0, "jump": 0}}, 422,
-     "objective"),
+    ({"objective": dict.fromkeys(TERMS, 0)}, 422, "objective"),
     ({"kb": "nope"}, 404, "kb"),
     ({"controller": "pid", "tune": "gains+thresholds"}, 422, "tune"),
     ({"controller": "pid", "store": True}, 422, "store"),

@@ -50,6 +50,7 @@ class ObjectiveWeights(BaseModel):
     steady: Weight = _W.steady
     time: Weight = _W.time
     jump: Weight = _W.jump
+    control: Weight = _W.control
 
 
 class TuneRequest(BaseModel):

@@ -95,14 +95,14 @@ def scaling(scale: float, client: Any = None) -> list[dict[str, Any]]:
 
 
 def time_to_beat(scenario: str, scale: float, target: float = 0.9) -> dict[str, Any]:
-    """Wall time (with the optimiser) until the best objective is <= target (Table 1 = 1)."""
+    """Wall time (with the optimiser) until the best objective is at most target x Table 1's."""
     table = kb.default_document().to_table()
     budget = max(4, round(3000 * scale))
     spec = _spec(budget, 20.0 * max(scale, 0.05), 1, None, (scenario,))
     reached: dict[str, float] = {}
 
     def watch(p: Progress) -> None:
-        if p.best <= target and "s" not in reached:
+        if p.best <= target * p.start and "s" not in reached:
             reached.update(s=p.elapsed_s, evaluations=float(p.evaluations))
 
     class Stop:

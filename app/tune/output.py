@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from app.tune.objective import FLOORS, TERM_METRICS, TERMS
+from app.tune.objective import FLOORS, TERM_METRICS, TERMS, mean_terms
 from app.tune.search import TuneResult
 from kb.document import MAX_DESCRIPTION, MAX_NAME, MAX_NOTES, KnowledgeBaseDocument
 from kb.document import validate_document as _validate
@@ -49,10 +49,10 @@ def provenance(result: TuneResult, source: str) -> dict[str, Any]:
         "objective": {
             "weights": {t: getattr(spec.weights, t) for t in TERMS},
             "terms": TERM_METRICS,
-            "definition": "sum of weight x (mean over the cases of the term's metric) / "
-            "(the same mean for the starting knowledge base, expert-smooth, at least the "
+            "definition": "mean over the cases of the sum of weight x the term's metric / "
+            "the starting knowledge base's on the same case (expert-smooth, at least the "
             "floor), divided by the sum of the weights; an unsettled run's time cost is its "
-            "duration",
+            "duration; metrics_before/after are means over the cases",
             "floors": FLOORS,
         },
         "scenarios": list(spec.scenarios),
@@ -67,8 +67,8 @@ def provenance(result: TuneResult, source: str) -> dict[str, Any]:
         "settings": result.cma_settings,
         "objective_before": result.start_objective,
         "objective_after": result.objective,
-        "metrics_before": _terms(result.start_terms),
-        "metrics_after": _terms(result.terms),
+        "metrics_before": _terms(mean_terms(result.start_terms)),
+        "metrics_after": _terms(mean_terms(result.terms)),
     }
 
 

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from app.tune.objective import TERMS, objective_terms, score
+from app.tune.objective import TERMS, case_terms, mean_terms, score
 from app.tune.search import TERM_LABELS, TuneResult, search_cases, tuned_table
 from sim.engine import evaluate_gains, simulate
 from sim.expert import GAIN_NAMES, RuleTable
@@ -25,7 +25,7 @@ from sim.target import BUILTIN
 
 __all__ = ["held_out_check", "write_report"]
 
-UNITS = {"average": "m", "overshoot": "m", "steady": "m", "time": "s", "jump": ""}
+UNITS = {"average": "m", "overshoot": "m", "steady": "m", "time": "s", "jump": "", "control": ""}
 TRAJECTORY_SCENARIOS = 3
 
 
@@ -58,25 +58,24 @@ def held_out_check(
             d = np.stack([start.distance_thresholds_m, tuned.distance_thresholds_m])
             a = np.stack([start.angle_thresholds_rad, tuned.angle_thresholds_rad])
             m = evaluate_gains(cases, gains, d, a)
-            terms = objective_terms(m)
+            terms = case_terms(m)
             rows["Table 1, expert-smooth"] = terms[0]
             rows["tuned, expert-smooth"] = terms[1]
         else:
-            rows["Table 1, expert-smooth"] = objective_terms(
-                evaluate_gains(cases, start.gains[None])
-            )[0]
+            rows["Table 1, expert-smooth"] = case_terms(evaluate_gains(cases, start.gains[None]))[0]
         pid_cases, _ = search_cases(spec, start, "pid", names, seed_list)
         pid_gains = [pid_start]
         if result.spec.controller == "pid":
             pid_gains.append(result.gains[None])
         elif baseline is not None:
             pid_gains.append(baseline.gains[None])
-        pm = objective_terms(evaluate_gains(pid_cases, np.concatenate(pid_gains)))
+        pm = case_terms(evaluate_gains(pid_cases, np.concatenate(pid_gains)))
         rows["PID, Table 1's gains"] = pm[0]
         if len(pm) > 1:
             rows["PID, tuned"] = pm[1]
         ref = rows["Table 1, expert-smooth"]
         objective = {k: float(score(v[None], ref, spec.weights)[0]) for k, v in rows.items()}
+        rows = {k: mean_terms(v) for k, v in rows.items()}
         out[group] = {
             "cases": [f"{n}:{s}" for n, s in labels],
             "terms": rows,
@@ -248,11 +247,11 @@ def write_report(
         "## The searched cases, before and after",
         "",
     ]
-    rows = {"start": result.start_terms, "tuned": result.terms}
+    rows = {"start": mean_terms(result.start_terms), "tuned": mean_terms(result.terms)}
     objective = {"start": result.start_objective, "tuned": result.objective}
     if baseline is not None:
-        rows["PID, Table 1's gains"] = baseline.start_terms
-        rows["PID, tuned"] = baseline.terms
+        rows["PID, Table 1's gains"] = mean_terms(baseline.start_terms)
+        rows["PID, tuned"] = mean_terms(baseline.terms)
         objective["PID, Table 1's gains"] = baseline.start_objective
         objective["PID, tuned"] = baseline.objective
     md += [*_terms_table(rows, objective), ""]

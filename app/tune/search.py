@@ -22,7 +22,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from app.tune.objective import TERMS, Weights, objective_terms, score
+from app.tune.objective import TERMS, Weights, case_terms, score
 from sim.controllers import TRADITIONAL_GAINS
 from sim.engine import Case, evaluate_gains
 from sim.expert import RuleTable
@@ -218,6 +218,7 @@ class Progress:
     generation: int
     best: float
     elapsed_s: float
+    start: float = 1.0  # the starting point's objective
 
     @property
     def eta_s(self) -> float:
@@ -238,9 +239,9 @@ class TuneResult:
     thresholds: tuple[np.ndarray, np.ndarray]
     start_objective: float
     objective: float
-    reference_terms: np.ndarray  # [len(TERMS)]: the starting knowledge base's term means
-    start_terms: np.ndarray
-    terms: np.ndarray
+    reference_terms: np.ndarray  # [n_cases, len(TERMS)]: the starting knowledge base's
+    start_terms: np.ndarray  # [n_cases, len(TERMS)], as reference_terms
+    terms: np.ndarray  # the best candidate's
     history: list[tuple[int, float, float]]  # (evaluations, generation's best, best so far)
     evaluations: int
     generations: int
@@ -291,7 +292,7 @@ def _tune(
     ref_cases, labels = search_cases(spec, table, "expert-smooth")
     reference_eval = evaluator_factory(ref_cases)
     ref_metrics = reference_eval(table.gains[None], None, None)
-    reference_terms = objective_terms(ref_metrics)[0]
+    reference_terms = case_terms(ref_metrics)[0]
     if spec.controller == "pid":
         start_table = RuleTable.single_rule(tuple(spec.base.pid_gains), "fixed")  # type: ignore[arg-type]
         cases, _ = search_cases(spec, start_table, "pid")
@@ -301,7 +302,7 @@ def _tune(
     par = Parametrization(start_table, spec.mode, sm.distance_band_m,
                           math.radians(sm.angle_band_deg))  # fmt: skip
     if spec.controller == "pid":
-        start_terms = objective_terms(evaluate(start_table.gains[None], None, None))[0]
+        start_terms = case_terms(evaluate(start_table.gains[None], None, None))[0]
     else:
         start_terms = reference_terms
     start_j = float(score(start_terms[None], reference_terms, spec.weights)[0])
@@ -341,7 +342,7 @@ def _tune(
             t0 = time.perf_counter()
             metrics = evaluate(par.gains(xs), dthr, athr)
             evaluate_s += time.perf_counter() - t0
-            terms = objective_terms(metrics)
+            terms = case_terms(metrics)
             js = score(terms, reference_terms, spec.weights)
             es.tell(list(xs), [float(j) if math.isfinite(j) else 1e30 for j in js])
             evaluations += lam
@@ -352,7 +353,7 @@ def _tune(
             history.append((evaluations, float(js[i]), best_j))
             if on_progress is not None:
                 on_progress(Progress(evaluations, spec.budget, generations, best_j,
-                                     time.perf_counter() - t_start))  # fmt: skip
+                                     time.perf_counter() - t_start, start_j))  # fmt: skip
             if es.stop() and "maxfevals" not in es.stop():
                 stop_reason = "converged: " + ", ".join(sorted(es.stop()))
                 break
@@ -385,6 +386,7 @@ def tuned_table(table: RuleTable, result: TuneResult) -> RuleTable:
                    angle_thresholds_rad=np.array(a))  # fmt: skip
 
 
-TERM_LABELS = dict(zip(TERMS, ("average deviation", "overshoot", "steady-state deviation",
-                               "time cost", "switch jump"), strict=True))  # fmt: skip
+_LABELS = ("average deviation", "overshoot", "steady-state deviation", "time cost", "switch jump",
+           "control jump")  # fmt: skip
+TERM_LABELS = dict(zip(TERMS, _LABELS, strict=True))
 DEFAULT_PID_GAINS = TRADITIONAL_GAINS
