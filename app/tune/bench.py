@@ -97,7 +97,7 @@ def scaling(scale: float, client: Any = None) -> list[dict[str, Any]]:
 def time_to_beat(scenario: str, scale: float, target: float = 0.9) -> dict[str, Any]:
     """Wall time (with the optimiser) until the best objective is at most target x Table 1's."""
     table = kb.default_document().to_table()
-    budget = max(4, round(3000 * scale))
+    budget = max(4, round(30_000 * scale))  # the search stops as soon as it gets there
     spec = _spec(budget, 20.0 * max(scale, 0.05), 1, None, (scenario,))
     reached: dict[str, float] = {}
 

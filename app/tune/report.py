@@ -269,11 +269,10 @@ def write_report(
         md += [f"Each term, {tuned_key} against {before_key}:", ""]
         md += [*_verdicts(data["terms"], before_key, tuned_key), ""]
     md += [
-        "A term not improved is one the objective traded for others (its weight against the "
-        "rest), or one the table's structure limits: with Table 1 the final approach is "
-        "governed by the near-ahead rule alone, so time cost and steady-state deviation move "
-        "only through that one cell's gains, and the jump term counts only runs that switch "
-        "rules.",
+        "A term not improved is one the search traded for the others at the weights above "
+        "(`--objective` sets them), or one these cases hardly measure: a random flight that "
+        "never stops leaves the UGV outside the settling band at the end, so its time cost "
+        "is about the run's duration whatever the gains.",
         "",
     ]
     _plot_convergence(out / "convergence.png", runs)
