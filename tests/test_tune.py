@@ -176,3 +176,18 @@ def test_the_speed_figures_script_runs_at_a_small_scale(capsys):
     assert t["cases"] == 20 and t["candidates"] >= 4 and 0 <= t["optimiser_share"] <= 1
     assert {b["scenario"] for b in out["beat_table1_by_10pct"]} == {"rear", "random"}
     assert "load" in t
+
+
+def test_ctrl_c_keeps_the_best_so_far():
+    table = kb.default_document().to_table()
+    spec = TuneSpec(scenarios=("rear",), budget=600, popsize=10, base=SHORT)
+    seen = []
+
+    def interrupt_after_three(p):
+        seen.append(p.best)
+        if p.generation == 3:
+            raise KeyboardInterrupt
+
+    result = tune(spec, table, on_progress=interrupt_after_three)
+    assert result.interrupted and result.stop_reason.startswith("interrupted")
+    assert result.evaluations == 30 and result.objective == seen[-1] <= result.start_objective

@@ -124,3 +124,23 @@ def test_the_server_runs_a_bounded_number_of_jobs_at_once() -> None:
         assert j.state == "failed" and "stopped by the test" in j.error
     jobs.start("10.0.0.3", 2, lambda job, p: (_ for _ in ()).throw(RuntimeError("x")), False)
     jobs.shutdown()
+
+
+def test_the_websocket_pushes_progress_until_the_job_ends(client: TestClient) -> None:
+    job_id = client.post("/api/tune", json=SMALL).json()["id"]
+    states = []
+    with client.websocket_connect(f"/api/tune/{job_id}/events") as ws:
+        while True:
+            snap = ws.receive_json()
+            states.append(snap["state"])
+            if snap["state"] not in ("queued", "running"):
+                break
+    assert states[-1] == "done" and snap["evaluations"] == snap["result"]["evaluations"]
+    from starlette.websockets import WebSocketDisconnect
+
+    with (
+        client.websocket_connect("/api/tune/nope/events") as ws,
+        pytest.raises(WebSocketDisconnect) as closed,
+    ):
+        ws.receive_json()
+    assert closed.value.code == 4404

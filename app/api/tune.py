@@ -1,17 +1,19 @@
 """Tuning jobs over REST: `POST /api/tune` starts one (202 with its id and Location), `GET
-/api/tune/{id}` polls its progress and result, `DELETE /api/tune/{id}` (or `POST
+/api/tune/{id}` polls its progress and result (or the websocket `/api/tune/{id}/events`
+pushes each change of it), `DELETE /api/tune/{id}` (or `POST
 .../cancel`) cancels it, keeping the best found so far, `GET /api/tune/{id}/report` is its
 report (Markdown; the plots under `.../report/{name}.png`). The search runs in a worker thread
 (app.tune.jobs); one job at a time per client address, EXPERTPID_TUNE_MAX_JOBS at once."""
 
 from __future__ import annotations
 
+import asyncio
 import dataclasses
 import math
 from typing import Annotated, Any, Literal
 
 from anyio import to_thread
-from fastapi import APIRouter, Request, Response
+from fastapi import APIRouter, Request, Response, WebSocket, WebSocketDisconnect
 from fastapi.responses import FileResponse, PlainTextResponse
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -243,3 +245,31 @@ async def get_report_file(job_id: str, name: str, request: Request) -> Response:
     if name not in REPORT_FILES or job.report_dir is None or job.state != "done":
         raise ApiError(404, [f"name: no {name!r} in this job's report"])
     return FileResponse(job.report_dir / name, media_type="image/png")
+
+
+EVENT_POLL_S = 0.1
+
+
+@router.websocket("/{job_id}/events")
+async def tune_events(websocket: WebSocket, job_id: str) -> None:
+    """The job's snapshot (as GET returns it) each time it changes, the last one when the job
+    has ended; then the socket is closed. An unknown job closes it with code 4404."""
+    jobs: TuneJobs = websocket.app.state.tune_jobs
+    job = jobs.get(job_id)
+    await websocket.accept()
+    if job is None:
+        await websocket.close(code=4404, reason=f"no tuning job {job_id!r}")
+        return
+    last: dict[str, Any] | None = None
+    try:
+        while True:
+            snap = job.snapshot()
+            if snap != last:
+                await websocket.send_json(snap)
+                last = snap
+            if snap["state"] not in ("queued", "running"):
+                break
+            await asyncio.sleep(EVENT_POLL_S)
+    except WebSocketDisconnect:
+        return
+    await websocket.close()
