@@ -216,6 +216,16 @@ def run_command(args: argparse.Namespace) -> int:
         raise CliError(str(exc)) from None
     spec = tune_spec(args, base, CliError)
     source = _open_source(args, CliError)
+    try:
+        return _tune_from(args, spec, source)
+    finally:
+        if source.store is not None:
+            source.store.close()
+
+
+def _tune_from(args: argparse.Namespace, spec: TuneSpec, source: Source) -> int:
+    from app.cli import CliError
+
     if spec.controller == "pid" and not args.out and not args.report:
         raise CliError(
             "--controller pid: give --out FILE.json or --report DIR (a fixed-gain "
