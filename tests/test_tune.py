@@ -191,3 +191,31 @@ def test_ctrl_c_keeps_the_best_so_far():
     result = tune(spec, table, on_progress=interrupt_after_three)
     assert result.interrupted and result.stop_reason.startswith("interrupted")
     assert result.evaluations == 30 and result.objective == seen[-1] <= result.start_objective
+
+
+def test_ctrl_c_on_the_command_line_writes_the_best_so_far(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "best.json"
+    p = subprocess.Popen(
+        [sys.executable, "-m", "app.cli", "tune", "--scenarios", "rear", "--duration", "5",
+         "--budget", "1000000", "--out", str(out)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )  # fmt: skip
+    seen, deadline = b"", time.monotonic() + 120
+    while b"gen=3" not in seen and time.monotonic() < deadline:  # the bar after 3 generations
+        chunk = os.read(p.stderr.fileno(), 4096)
+        if not chunk:
+            break
+        seen += chunk
+    p.send_signal(signal.SIGINT)
+    stdout, _ = p.communicate(timeout=60)
+    assert p.returncode == 0, seen[-300:]
+    assert b"stopped: interrupted" in stdout
+    prov = read_provenance(kb.load_document(out))
+    assert prov["stopped"].startswith("interrupted") and 0 < prov["evaluations"] < 1_000_000

@@ -218,6 +218,10 @@ def run_command(args: argparse.Namespace) -> int:
     source = _open_source(args, CliError)
     try:
         return _tune_from(args, spec, source)
+    except KeyboardInterrupt:  # before the first generation: there is no best yet
+        print("expertpid: interrupted before the search had a result; nothing written",
+              file=sys.stderr)  # fmt: skip
+        return 130
     finally:
         if source.store is not None:
             source.store.close()
