@@ -15,7 +15,7 @@ from anyio import CapacityLimiter, to_thread
 from fastapi import APIRouter, FastAPI
 from pydantic import BaseModel
 
-from app.api import compare, health, kbs, sessions
+from app.api import compare, health, kbs, sessions, tune
 from app.errors import StrictJSONResponse, install_error_handlers
 from app.live.loop import TickLoop
 from app.live.sessions import SessionManager, UnknownSession
@@ -24,6 +24,7 @@ from app.middleware import BodySizeLimit, HeadAsGet
 from app.page import install_page
 from app.schemas import KnowledgeBaseWrite
 from app.settings import Settings
+from app.tune.jobs import TuneJobs
 from kb.store import KnowledgeBaseStore
 
 DESCRIPTION = """\
@@ -90,6 +91,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             await to_thread.run_sync(store.migrate)
             app.state.store = store
             app.state.validation_limiter = CapacityLimiter(settings.validation_threads)
+            app.state.tune_jobs = TuneJobs(settings.tune_max_jobs)
             await to_thread.run_sync(warm_up, settings.live_dt_s)
             manager = SessionManager(
                 settings.live_dt_s,
@@ -119,6 +121,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 loop.stop()
                 manager.close_all()
         finally:
+            jobs = getattr(app.state, "tune_jobs", None)
+            if jobs is not None:
+                await to_thread.run_sync(jobs.shutdown)
             store.close()
 
     app = FastAPI(
@@ -140,6 +145,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.include_router(viewer)
     app.include_router(compare.router)
     install_page(app)
+    app.include_router(tune.router)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
     app.add_middleware(HeadAsGet)
     return app

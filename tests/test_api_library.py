@@ -305,6 +305,12 @@ def test_the_openapi_schema_lists_the_whole_api_with_examples(client: TestClient
         ("POST", "/api/compare"),
         ("POST", "/api/sweep"),
         ("POST", "/api/smoothing"),
+        ("POST", "/api/tune"),
+        ("GET", "/api/tune/{job_id}"),
+        ("DELETE", "/api/tune/{job_id}"),
+        ("POST", "/api/tune/{job_id}/cancel"),
+        ("GET", "/api/tune/{job_id}/report"),
+        ("GET", "/api/tune/{job_id}/report/{name}"),
     }
     put = spec["paths"]["/api/kbs/{kb_id}"]["put"]
     assert {"412", "428", "422", "404"} <= set(put["responses"])
