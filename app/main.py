@@ -14,6 +14,7 @@ from anyio import CapacityLimiter, to_thread
 from fastapi import FastAPI
 from pydantic import BaseModel
 
+from app.access import announce_mode
 from app.api import health, kbs, sessions
 from app.errors import StrictJSONResponse, install_error_handlers
 from app.live.loop import TickLoop
@@ -66,6 +67,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         )
         try:
             await to_thread.run_sync(store.migrate)
+            announce_mode(settings)
             app.state.store = store
             app.state.validation_limiter = CapacityLimiter(settings.validation_threads)
             await to_thread.run_sync(warm_up, settings.live_dt_s)

@@ -84,6 +84,7 @@ def serve(host: str | None = None, port: int | None = None, db_url: str | None =
         host=settings.host,
         port=settings.port,
         log_level=settings.log_level.lower(),
+        root_path=settings.root_path,
         http=guarded_protocol(
             settings.header_timeout_s, settings.body_timeout_s, connection_bound(settings)
         ),

@@ -9,11 +9,12 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 ENV_PREFIX = "EXPERTPID_"
 DB_FILE_NAME = "expertpid.db"
+EXERCISES_DIR = Path(__file__).resolve().parent.parent / "exercises"
 
 
 class Settings(BaseSettings):
@@ -99,6 +100,39 @@ class Settings(BaseSettings):
     scene_view: bool = Field(
         True, description="serve each session's viser 3D view (off in tests unless asked)"
     )
+
+    # --- teaching: access, limits per client, exercises (app/access.py, app/exercises.py) ---
+    instructor_token: SecretStr | None = Field(
+        None,
+        description="when set, writes to the shared library and the list of every session "
+        "need `Authorization: Bearer <token>`; unset or empty: the app runs open",
+    )
+    root_path: str = Field(
+        "", description="path prefix under which a reverse proxy serves the app (e.g. /lab)"
+    )
+    session_rate_per_min: float = Field(
+        120.0, gt=0, description="sessions one client address may create per minute"
+    )
+    session_burst: int = Field(
+        120, ge=1, description="sessions one client address may create at once"
+    )
+    check_rate_per_min: float = Field(
+        240.0, gt=0, description="exercise checks one client address may ask for per minute"
+    )
+    check_burst: int = Field(
+        120, ge=1, description="exercise checks one client address may ask for at once"
+    )
+    check_threads: int = Field(
+        2, ge=1, le=64, description="exercise checks run at once (worker threads)"
+    )
+    exercises_dir: Path = Field(EXERCISES_DIR, description="where the exercise files are")
+
+    @field_validator("instructor_token", mode="before")
+    @classmethod
+    def _blank_is_none(cls, v: object) -> object:
+        if isinstance(v, str):
+            return v.strip() or None  # a token read from a file often ends with a newline
+        return v
 
     def database_url(self) -> str:
         if self.db_url:

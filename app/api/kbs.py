@@ -14,6 +14,7 @@ from fastapi import APIRouter, Path, Query, Request, Response
 from pydantic import BeforeValidator, ValidationError
 from starlette.convertors import StringConvertor, register_url_convertor
 
+from app.access import INSTRUCTOR_RESPONSES, InstructorOnly
 from app.api.deps import Precondition, Store, quote_etag
 from app.errors import (
     BODY_RESPONSES,
@@ -61,6 +62,8 @@ class KbIdSegment(StringConvertor):
 register_url_convertor("kb_id", KbIdSegment())
 
 router = APIRouter(prefix="/api/kbs", tags=["knowledge bases"], responses=COMMON_RESPONSES)
+WRITE = [InstructorOnly]
+"""Every write to the shared library: the instructor token when one is set (app.access)."""
 
 ID_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
 MAX_VERSION = 2**31 - 1
@@ -309,10 +312,15 @@ def list_kbs(store: Store) -> KnowledgeBaseList:
 
 @router.post(
     "",
+    dependencies=WRITE,
     status_code=201,
     summary="Create a knowledge base from a document",
     openapi_extra={"requestBody": WRITE_BODY},
-    responses={201: {"headers": {**ETAG_HEADER, **LOCATION_HEADER}}, **BODY_RESPONSES},
+    responses={
+        **INSTRUCTOR_RESPONSES,
+        201: {"headers": {**ETAG_HEADER, **LOCATION_HEADER}},
+        **BODY_RESPONSES,
+    },
 )
 async def create_kb(store: Store, request: Request, response: Response) -> KnowledgeBaseRead:
     """The body is a knowledge-base document; read-only fields (as GET returns them) are
@@ -324,10 +332,15 @@ async def create_kb(store: Store, request: Request, response: Response) -> Knowl
 
 @router.post(
     "/import",
+    dependencies=WRITE,
     status_code=201,
     summary="Import a knowledge-base JSON file (the CLI's --kb format)",
     openapi_extra={"requestBody": JSON_DOCUMENT_BODY},
-    responses={201: {"headers": {**ETAG_HEADER, **LOCATION_HEADER}}, **BODY_RESPONSES},
+    responses={
+        **INSTRUCTOR_RESPONSES,
+        201: {"headers": {**ETAG_HEADER, **LOCATION_HEADER}},
+        **BODY_RESPONSES,
+    },
 )
 async def import_kb(store: Store, request: Request, response: Response) -> KnowledgeBaseRead:
     """The body is the file's bytes, exactly as `GET /api/kbs/{id}/export` wrote them or
@@ -340,8 +353,10 @@ async def import_kb(store: Store, request: Request, response: Response) -> Knowl
 
 @router.post(
     "/default/recreate",
+    dependencies=WRITE,
     summary="Recreate the default knowledge base (Table 1)",
     responses={
+        **INSTRUCTOR_RESPONSES,
         200: {"description": "Reset to Table 1 as a new version", "headers": ETAG_HEADER},
         201: {
             "description": "Recreated after a deletion",
@@ -377,9 +392,11 @@ def get_kb(kb_id: KbId, store: Store, response: Response) -> KnowledgeBaseRead:
 
 @router.put(
     "/{kb_id:kb_id}",
+    dependencies=WRITE,
     summary="Replace a knowledge base (needs If-Match)",
     openapi_extra={"requestBody": WRITE_BODY},
     responses={
+        **INSTRUCTOR_RESPONSES,
         200: {"headers": ETAG_HEADER},
         **NOT_FOUND,
         **PRECONDITION_RESPONSES,
@@ -396,9 +413,11 @@ async def replace_kb(
 
 @router.patch(
     "/{kb_id:kb_id}",
+    dependencies=WRITE,
     summary="Change part of a knowledge base with a JSON merge patch (needs If-Match)",
     openapi_extra={"requestBody": MERGE_PATCH_BODY},
     responses={
+        **INSTRUCTOR_RESPONSES,
         200: {"headers": ETAG_HEADER},
         415: {"model": Problem, "description": "The body is not a merge patch"},
         **NOT_FOUND,
@@ -437,9 +456,10 @@ async def patch_kb(
 
 @router.delete(
     "/{kb_id:kb_id}",
+    dependencies=WRITE,
     status_code=204,
     summary="Delete a knowledge base (needs If-Match)",
-    responses={**NOT_FOUND, **PRECONDITION_RESPONSES},
+    responses={**INSTRUCTOR_RESPONSES, **NOT_FOUND, **PRECONDITION_RESPONSES},
 )
 def delete_kb(kb_id: KbId, store: Store, if_match: Precondition) -> Response:
     """Also the default: it is deleted only by this explicit request, and
@@ -463,8 +483,10 @@ def get_version(kb_id: KbId, n: VersionNumber, store: Store) -> VersionRead:
 
 @router.post(
     "/{kb_id:kb_id}/versions/{n}/restore",
+    dependencies=WRITE,
     summary="Restore version n as a new version (needs If-Match)",
     responses={
+        **INSTRUCTOR_RESPONSES,
         200: {"headers": ETAG_HEADER},
         409: {"model": Problem, "description": "Version n is a deletion"},
         **NOT_FOUND,

@@ -4,12 +4,14 @@ scenario, download the run log (CSV, MCAP), delete; telemetry over a websocket."
 
 from __future__ import annotations
 
+import time
 from typing import Annotated, Any
 
 from anyio import to_thread
 from fastapi import APIRouter, Body, Depends, Query, Request, Response, WebSocket
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from app.access import INSTRUCTOR_RESPONSES, InstructorOnly
 from app.api.kbs import _document_from_body, _parse_json_body, off_the_loop
 from app.errors import BODY_RESPONSES, COMMON_RESPONSES, ApiError, Problem, problem_response
 from app.live.runlog import write_csv, write_mcap
@@ -278,10 +280,48 @@ async def create_session(m: Manager, request: Request, response: Response) -> Se
     return _read(m, s)
 
 
-@router.get("", summary="The live sessions' ids")
-async def list_sessions(m: Manager) -> dict[str, list[str]]:
+class SessionSummary(BaseModel):
+    id: str
+    state: str
+    t: float = Field(description="simulation time [s]")
+    scenario: str
+    controller: str
+    kb: dict[str, Any] = Field(description="kb_id and version, or the sha256 of a draft")
+    metrics: dict[str, Any] = Field(description="running metrics since the last reset")
+    watchers: int = Field(description="telemetry websockets open on it")
+    created_at: float = Field(description="wall clock, Unix seconds")
+    last_activity: float = Field(description="wall clock of its last request, Unix seconds")
+    idle_s: float = Field(description="seconds since then (watched sessions are never idle)")
+    exercises: dict[str, Any] = Field(description="exercise id -> the goals met at its last check")
+
+
+class SessionList(BaseModel):
+    items: list[SessionSummary]
+
+
+@router.get(
+    "",
+    summary="Every live session (the instructor's list)",
+    dependencies=[InstructorOnly],
+    responses=INSTRUCTOR_RESPONSES,
+)
+async def list_sessions(m: Manager, request: Request) -> SessionList:
+    """With an instructor token configured, it is needed here (students see their own
+    sessions only, by id); without one the app is open and so is this list."""
+    book = getattr(request.app.state, "exercise_results", None)
+    wall, now = time.time(), m.clock()
     with m.lock:
-        return {"items": list(m.sessions)}
+        items = [
+            SessionSummary(
+                id=s.id, state=s.state, t=m.pool.time_s(s.slot), scenario=s.options.scenario,
+                controller=s.options.controller, kb=s.kb.provenance(), metrics=m.metrics_of(s),
+                watchers=s.watchers, created_at=s.created_at,
+                last_activity=wall - (now - s.last_seen), idle_s=max(0.0, now - s.last_seen),
+                exercises=book.of(s.id) if book is not None else {},
+            )
+            for s in m.sessions.values()
+        ]  # fmt: skip
+    return SessionList(items=items)
 
 
 @router.get("/{session_id}", summary="Settings, state and running metrics", responses=NOT_FOUND)
