@@ -23,7 +23,15 @@ MAX_EXAMPLES = int(os.environ.get("EXPERTPID_FUZZ_EXAMPLES", "40"))
 DERANDOMIZE = os.environ.get("EXPERTPID_FUZZ_RANDOM") != "1"
 
 _tmp = tempfile.TemporaryDirectory(prefix="expertpid-fuzz-")
-app = create_app(Settings(db_url=f"sqlite:///{Path(_tmp.name) / 'fuzz.db'}"))
+# The fuzzer is one address sending thousands of requests: the per-address rates (tested in
+# test_limits.py) are set out of its way.
+app = create_app(
+    Settings(
+        db_url=f"sqlite:///{Path(_tmp.name) / 'fuzz.db'}",
+        session_burst=1_000_000,
+        check_burst=1_000_000,
+    )
+)
 # A request the schema allows may still be refused for reasons JSON Schema cannot state: the
 # knowledge base's cross-field rules (thresholds ascending, table shape = thresholds, smoothing
 # bands that fit), a stale If-Match (412) or one missing (428), an id that does not exist.

@@ -29,6 +29,7 @@ from app.live.sessions import (
 )
 from app.live.telemetry import TelemetryHub
 from app.options import RunOptions
+from app.ratelimit import SESSION_RATE
 from kb.document import KnowledgeBaseDocument, default_document, error_location
 from kb.store import DEFAULT_KB_ID, KnowledgeBaseStore, NotFound
 from sim import layout as L
@@ -255,7 +256,13 @@ async def _json_object(request: Request, optional: bool = False) -> dict[str, An
     "",
     status_code=201,
     summary="Start a live session (paused at t = 0)",
-    responses={429: {"model": Problem, "description": "Too many sessions (Retry-After)"}},
+    dependencies=[SESSION_RATE],
+    responses={
+        429: {
+            "model": Problem,
+            "description": "Too many sessions, or too many created from this address (Retry-After)",
+        }
+    },
     openapi_extra={"requestBody": {**_body_schema(SessionCreate), "required": False}},
 )
 async def create_session(m: Manager, request: Request, response: Response) -> SessionRead:
