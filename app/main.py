@@ -15,8 +15,9 @@ from fastapi import FastAPI
 from pydantic import BaseModel
 
 from app.access import announce_mode
-from app.api import health, kbs, sessions
+from app.api import exercises, health, kbs, sessions
 from app.errors import StrictJSONResponse, install_error_handlers
+from app.exercises import ResultsBook, load_exercises
 from app.live.loop import TickLoop
 from app.live.sessions import SessionManager
 from app.live.telemetry import TelemetryHub
@@ -68,6 +69,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         try:
             await to_thread.run_sync(store.migrate)
             announce_mode(settings)
+            app.state.exercises = await to_thread.run_sync(load_exercises, settings.exercises_dir)
             app.state.store = store
             app.state.validation_limiter = CapacityLimiter(settings.validation_threads)
             await to_thread.run_sync(warm_up, settings.live_dt_s)
@@ -107,12 +109,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         default_response_class=StrictJSONResponse,
     )
     app.state.settings = settings
+    app.state.exercise_results = ResultsBook()
     _document_schemas(app, [KnowledgeBaseWrite])
     install_error_handlers(app)
     app.include_router(health.router)
     app.include_router(kbs.router)
     app.include_router(sessions.router)
     app.include_router(sessions.stats_router)
+    app.include_router(exercises.router)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
     app.add_middleware(HeadAsGet)
     return app
