@@ -301,6 +301,7 @@ def test_the_openapi_schema_lists_the_whole_api_with_examples(client: TestClient
         ("GET", "/api/sessions/{session_id}/log.csv"),
         ("GET", "/api/sessions/{session_id}/log.mcap"),
         ("GET", "/api/live/stats"),
+        ("GET", "/viser/{session_id}/"),
     }
     put = spec["paths"]["/api/kbs/{kb_id}"]["put"]
     assert {"412", "428", "422", "404"} <= set(put["responses"])
