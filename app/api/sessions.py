@@ -284,7 +284,7 @@ async def create_session(m: Manager, request: Request, response: Response) -> Se
             [f"(request): {m.max_sessions} live sessions are running; try again later"],
             {"Retry-After": str(exc.retry_after_s)},
         ) from None
-    response.headers["Location"] = f"/api/sessions/{s.id}"
+    response.headers["Location"] = f"{request.scope.get('root_path', '')}/api/sessions/{s.id}"
     return _read(m, s)
 
 

@@ -1,0 +1,58 @@
+"""Behind a reverse proxy under a path prefix (README's nginx example: the proxy strips
+/lab and the app runs with EXPERTPID_ROOT_PATH=/lab): the API answers, and every URL the app
+writes (Location, the OpenAPI page's schema URL) carries the prefix."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from fastapi.testclient import TestClient
+
+import kb
+from app import server
+from app.main import create_app
+from app.settings import Settings
+
+PREFIX = "/lab"
+
+
+@pytest.fixture
+def proxied(tmp_path: Path) -> Iterator[TestClient]:
+    settings = Settings(db_url=f"sqlite:///{tmp_path / 'p.db'}", scene_view=False, root_path=PREFIX)
+    # What uvicorn --root-path does: the prefix in the scope's root_path, the path as the
+    # proxy sent it (stripped).
+    with TestClient(create_app(settings), root_path=PREFIX) as c:
+        yield c
+
+
+def test_the_api_answers_under_the_prefix_with_prefixed_urls(proxied: TestClient) -> None:
+    assert proxied.get("/api/health").status_code == 200
+    doc = kb.default_document().model_dump(mode="json")
+    r = proxied.post("/api/kbs", json=doc)
+    assert r.status_code == 201 and r.headers["location"].startswith(f"{PREFIX}/api/kbs/")
+    r = proxied.post("/api/sessions")
+    assert r.status_code == 201 and r.headers["location"].startswith(f"{PREFIX}/api/sessions/")
+
+
+def test_the_openapi_page_finds_its_schema_under_the_prefix(proxied: TestClient) -> None:
+    page = proxied.get("/docs").text
+    assert f"{PREFIX}/openapi.json" in page
+
+
+def test_serve_hands_the_root_path_to_uvicorn(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    seen: dict[str, Any] = {}
+
+    def fake_run(self: Any, *args: Any, **kwargs: Any) -> None:
+        seen["root_path"] = self.config.root_path
+        seen["host"] = self.config.host
+
+    monkeypatch.setattr("uvicorn.Server.run", fake_run)
+    monkeypatch.setenv("EXPERTPID_ROOT_PATH", PREFIX)
+    monkeypatch.setenv("EXPERTPID_DB_URL", f"sqlite:///{tmp_path / 's.db'}")
+    server.serve()
+    assert seen == {"root_path": PREFIX, "host": "127.0.0.1"}
