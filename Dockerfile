@@ -4,28 +4,29 @@
 # (--build-arg BASE=local/python-base); it needs python3 with venv and pip.
 ARG BASE=python:3.11-slim
 
-# --- build: the project and its dependencies into a virtual environment -------------------
+# --- build: the dependencies and the project (editable, so that the app finds the files
+# beside its source: exercises/, and the page's static/ and docs/) in a virtual environment
 FROM ${BASE} AS build
 ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 PYTHONDONTWRITEBYTECODE=1
-RUN python3 -m venv /opt/expertpid
-WORKDIR /src
+RUN python3 -m venv /opt/expertpid/venv
+WORKDIR /opt/expertpid/src
 COPY pyproject.toml README.md ./
 COPY sim sim
 COPY kb kb
 COPY app app
-RUN /opt/expertpid/bin/pip install --no-cache-dir .
+RUN /opt/expertpid/venv/bin/pip install --no-cache-dir -e .
 
-# --- run: the environment, the exercises, a non-root user, data on a volume ---------------
+# --- run: the environment and the source, a non-root user, data on a volume ---------------
 FROM ${BASE}
-ENV PATH=/opt/expertpid/bin:$PATH \
+ENV PATH=/opt/expertpid/venv/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     EXPERTPID_HOST=0.0.0.0 \
     EXPERTPID_PORT=8000 \
     EXPERTPID_DATA_DIR=/data \
-    EXPERTPID_EXERCISES_DIR=/opt/expertpid-exercises \
     NUMBA_CACHE_DIR=/var/cache/expertpid/numba
 COPY --from=build /opt/expertpid /opt/expertpid
-COPY exercises /opt/expertpid-exercises
+WORKDIR /opt/expertpid/src
+COPY exercises exercises
 RUN mkdir -p /data /var/cache/expertpid/numba \
     && chown -R 10001:10001 /data /var/cache/expertpid
 USER 10001:10001
