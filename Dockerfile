@@ -27,6 +27,7 @@ ENV PATH=/opt/expertpid/venv/bin:$PATH \
 COPY --from=build /opt/expertpid /opt/expertpid
 WORKDIR /opt/expertpid/src
 COPY exercises exercises
+COPY docs docs
 RUN mkdir -p /data /var/cache/expertpid/numba \
     && chown -R 10001:10001 /data /var/cache/expertpid
 USER 10001:10001

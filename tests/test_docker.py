@@ -108,7 +108,8 @@ def test_dockerignore_keeps_the_context_to_what_the_image_needs() -> None:
     assert {"pyproject.toml", "README.md", "sim", "kb", "app", "exercises"} <= allowed
     assert not allowed & {".venv", "data", ".git", "tests"}
     for copied in re.findall(r"^COPY (?!--from)(\S+)", DOCKERFILE.read_text(), re.M):
-        assert copied in allowed, f"COPY {copied} is not in the build context"
+        inside = copied in allowed or any(a.startswith(copied + "/") for a in allowed)
+        assert inside, f"COPY {copied} is not in the build context"
 
 
 def test_compose_runs_the_app_with_postgres() -> None:
