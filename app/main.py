@@ -16,13 +16,14 @@ from fastapi import APIRouter, FastAPI
 from pydantic import BaseModel
 
 from app.access import announce_mode
-from app.api import exercises, health, kbs, sessions
+from app.api import compare, exercises, health, kbs, sessions
 from app.errors import StrictJSONResponse, install_error_handlers
 from app.exercises import ResultsBook, load_exercises
 from app.live.loop import TickLoop
 from app.live.sessions import SessionManager, UnknownSession
 from app.live.telemetry import TelemetryHub
 from app.middleware import BodySizeLimit, HeadAsGet
+from app.page import install_page
 from app.schemas import KnowledgeBaseWrite
 from app.settings import Settings
 from kb.store import KnowledgeBaseStore
@@ -143,6 +144,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(exercises.router)
     if settings.scene_view and (viewer := _viewer_router(app)) is not None:
         app.include_router(viewer)
+    app.include_router(compare.router)
+    install_page(app)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
     app.add_middleware(HeadAsGet)
     return app
