@@ -28,6 +28,7 @@ COPY --from=build /opt/expertpid /opt/expertpid
 WORKDIR /opt/expertpid/src
 COPY exercises exercises
 COPY docs docs
+COPY static static
 RUN mkdir -p /data /var/cache/expertpid/numba \
     && chown -R 10001:10001 /data /var/cache/expertpid
 USER 10001:10001
