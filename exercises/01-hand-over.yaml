@@ -1,7 +1,7 @@
 id: hand-over
 title: A hand-over without a jolt
 text: |
-  Without smoothing (controller `expert`), the angular command jumps by about 0.14 when the
+  Without smoothing (controller `expert`), the angular command jumps by about 0.15 when the
   rear case switches from the near-ahead rule to the near-side rule and back: the two rules'
   angular gains are far apart.
 

@@ -2,7 +2,7 @@ id: less-overshoot
 title: Less overshoot on the rear case
 text: |
   With smoothing (controller `expert-smooth`, the default), the UGV on the rear case crosses
-  the UAV's track by about 0.26 m before it settles. Most of that run is spent in the
+  the UAV's track by about 0.25 m before it settles. Most of that run is spent in the
   near-ahead rule (row 0, column 0).
 
   Change only the near-ahead rule's angular gains so that the overshoot on the rear case is
