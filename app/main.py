@@ -15,8 +15,10 @@ from anyio import CapacityLimiter, to_thread
 from fastapi import APIRouter, FastAPI
 from pydantic import BaseModel
 
-from app.api import compare, health, kbs, sessions, tune
+from app.access import announce_mode
+from app.api import compare, exercises, health, kbs, sessions, tune
 from app.errors import StrictJSONResponse, install_error_handlers
+from app.exercises import ResultsBook, load_exercises
 from app.live.loop import TickLoop
 from app.live.sessions import SessionManager, UnknownSession
 from app.live.telemetry import TelemetryHub
@@ -89,6 +91,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         )
         try:
             await to_thread.run_sync(store.migrate)
+            announce_mode(settings)
+            app.state.exercises = await to_thread.run_sync(load_exercises, settings.exercises_dir)
             app.state.store = store
             app.state.validation_limiter = CapacityLimiter(settings.validation_threads)
             app.state.tune_jobs = TuneJobs(settings.tune_max_jobs)
@@ -135,12 +139,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         default_response_class=StrictJSONResponse,
     )
     app.state.settings = settings
+    app.state.exercise_results = ResultsBook()
     _document_schemas(app, [KnowledgeBaseWrite])
     install_error_handlers(app)
     app.include_router(health.router)
     app.include_router(kbs.router)
     app.include_router(sessions.router)
     app.include_router(sessions.stats_router)
+    app.include_router(exercises.router)
     if settings.scene_view and (viewer := _viewer_router(app)) is not None:
         app.include_router(viewer)
     app.include_router(compare.router)

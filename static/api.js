@@ -1,6 +1,14 @@
 // REST helpers: every call returns {ok, status, data, etag, problems}; rejections carry the
 // server's "field: reason" problems unchanged, so that the page can show them at their field.
 
+/** The page's own folder: "/" on its own host, "/lab/" behind a proxy's path prefix. */
+export const BASE = new URL(".", document.baseURI).pathname;
+
+/** An app path ("/api/...", as the server names them) under the page's folder. */
+export function href(path) {
+  return path.startsWith("/") ? BASE + path.slice(1) : path;
+}
+
 export async function call(method, url, body, headers = {}) {
   const init = { method, headers: { ...headers } };
   if (body !== undefined) {
@@ -13,7 +21,7 @@ export async function call(method, url, body, headers = {}) {
   }
   let res;
   try {
-    res = await fetch(url, init);
+    res = await fetch(href(url), init);
   } catch (err) {
     return { ok: false, status: 0, data: null, etag: null, problems: [`(network): ${err}`] };
   }

@@ -1,7 +1,7 @@
 // The page: the user's own live session (its id remembered in localStorage), its 3D view,
 // the bar, the knowledge-base editor, the live plots from the telemetry websocket, and the
 // comparison. window.__lab holds the page's state (session, editor, charts, switches).
-import { call, download } from "./api.js";
+import { call, download, href } from "./api.js";
 import { Compare } from "./compare.js";
 import { Editor } from "./editor.js";
 import { Plots } from "./plots.js";
@@ -54,9 +54,9 @@ class Lab {
     this.session = s;
     this.plots.clear();
     this.sessionChanged(s);
-    if (this.features?.viewer) $("viewer").src = s.viewer_url;
+    if (this.features?.viewer) $("viewer").src = href(s.viewer_url);
     else $("viewer").srcdoc = "<p style='font:14px system-ui;padding:1em'>The 3D view is not installed on this server (viser).</p>";
-    $("csv").href = `/api/sessions/${s.id}/log.csv`;
+    $("csv").href = href(`/api/sessions/${s.id}/log.csv`);
     this.connect();
   }
 
@@ -144,7 +144,7 @@ class Lab {
   connect() {
     if (this.ws) { this.ws.onclose = null; this.ws.close(); }
     const proto = location.protocol === "https:" ? "wss:" : "ws:";
-    const ws = new WebSocket(`${proto}//${location.host}${this.session.telemetry_url}`);
+    const ws = new WebSocket(`${proto}//${location.host}${href(this.session.telemetry_url)}`);
     this.ws = ws;
     const sid = this.session.id;
     ws.onmessage = (ev) => {

@@ -2,10 +2,10 @@
 // settings with the editor's draft; the Table-2-style metrics with units and links to their
 // definitions, and the three trajectories in one x-y plot. Sweep: POST /api/sweep, a table of
 // where the paper's direction holds.
-import { call, el, fmt } from "./api.js";
+import { call, el, fmt, href } from "./api.js";
 
 const $ = (id) => document.getElementById(id);
-const DOC = "/doc/metrics.md";
+const DOC = href("/doc/metrics.md");
 export const METRICS = [
   ["historical average deviation", "average_deviation_m", "m"],
   ["overshoot", "overshoot_m", "m"],

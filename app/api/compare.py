@@ -24,6 +24,7 @@ from app.api.kbs import _parse_json_body, strict_document
 from app.cli import MAX_SWEEP_VALUES, CliError, compare_controllers, comparison_cases, flag_of
 from app.errors import BODY_RESPONSES, COMMON_RESPONSES, ApiError
 from app.options import RunOptions
+from app.ratelimit import CHECK_RATE
 from kb.document import KnowledgeBaseDocument, KnowledgeBaseError, default_document
 from sim import layout as L
 from sim.controllers import CONTROLLER_NAMES
@@ -249,6 +250,7 @@ def _sweep(data: dict[str, Any]) -> dict[str, Any]:
     "/compare",
     summary="pid, expert and expert-smooth on one scenario, as `expertpid compare --json`",
     openapi_extra={"requestBody": _options_schema(COMPARE_FIELDS)},
+    dependencies=[CHECK_RATE],
 )
 async def compare(request: Request) -> dict[str, Any]:
     """The body is `expertpid compare`'s options (RunOptions' names; all optional, the CLI's
@@ -262,6 +264,7 @@ async def compare(request: Request) -> dict[str, Any]:
     "/sweep",
     summary="Where the paper's direction holds, as `expertpid sweep --json`",
     openapi_extra={"requestBody": _options_schema(SWEEP_FIELDS)},
+    dependencies=[CHECK_RATE],
 )
 async def sweep(request: Request) -> dict[str, Any]:
     """compare's options plus `scales` and `speeds` (the grid of command scale and speed

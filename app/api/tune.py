@@ -17,6 +17,7 @@ from fastapi import APIRouter, Request, Response, WebSocket, WebSocketDisconnect
 from fastapi.responses import FileResponse, PlainTextResponse
 from pydantic import BaseModel, ConfigDict, Field
 
+from app.access import require_instructor
 from app.api.deps import Store, quote_etag
 from app.errors import BODY_RESPONSES, COMMON_RESPONSES, ApiError, Problem
 from app.tune.jobs import Busy, Job, TuneJobs
@@ -139,6 +140,8 @@ def _summary(result: TuneResult, doc: Any, stored: Any) -> dict[str, Any]:
 async def start_tune(body: TuneRequest, request: Request, response: Response,
                      store: Store) -> dict[str, Any]:  # fmt: skip
     settings = request.app.state.settings
+    if body.store:  # a write to the shared library: the instructor's, when a token is set
+        require_instructor(request)
     spec = _spec(body, settings.tune_max_budget, settings.tune_max_robot_steps)
     try:
         stored = await to_thread.run_sync(lambda: store.get(body.kb))
