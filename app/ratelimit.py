@@ -116,7 +116,8 @@ SESSION_RATE = rate_limited(
     "session", "new sessions", "EXPERTPID_SESSION_RATE_PER_MIN, EXPERTPID_SESSION_BURST"
 )
 CHECK_RATE = rate_limited(
-    "check", "runs (exercise checks, compare, sweep)",
+    "check",
+    "runs (exercise checks, compare, sweep)",
     "EXPERTPID_CHECK_RATE_PER_MIN, EXPERTPID_CHECK_BURST",
 )
 RATE_RESPONSES: dict[int | str, dict[str, Any]] = {
