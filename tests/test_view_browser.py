@@ -11,7 +11,6 @@ from __future__ import annotations
 import io
 import math
 import os
-import socket
 import tempfile
 import threading
 import time
@@ -23,21 +22,11 @@ import numpy as np
 import pytest
 import uvicorn
 from fastapi import FastAPI
+from page_support import CHROMIUM, LAUNCH_ARGS, free_port
 
 from app.live.view import SceneView
 from app.live.viewer import viewer_router
 
-CHROMIUM = Path("/usr/bin/chromium")
-LAUNCH_ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
 SCREENSHOT_ENV = "EXPERTPID_VIEWER_SCREENSHOT"
 """If set, the test also saves its screenshot to this path (how docs/img/viewer.png was made)."""
 
@@ -47,12 +36,6 @@ pytestmark = [
         not CHROMIUM.exists(), reason="needs Debian's chromium at /usr/bin/chromium"
     ),
 ]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 class FakeSimulation:
@@ -112,7 +95,7 @@ def served_view() -> Iterator[tuple[str, SceneView, list[tuple[str, dict]]]]:
     view.set_rules([0.5, 1.5, 3.0], [15.0, 45.0, 90.0])
     app = FastAPI()
     app.include_router(viewer_router(lambda sid: view if sid == "s1" else None))
-    port = _free_port()
+    port = free_port()
     server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()
