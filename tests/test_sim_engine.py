@@ -290,21 +290,20 @@ def test_a_rule_table_of_another_shape_can_be_swapped_in_mid_run():
 
 
 def test_time_smoothing_across_a_table_swap_starts_from_the_old_rules_output():
-    """The old rule's gains are kept in the robot's state: the output does not jump."""
+    """The old rule's gains are kept in the robot's state: at a swap to a table with other
+    gains (the same rule in force) the output does not jump, where the unsmoothed one does."""
     strong = TABLE.with_gains(TABLE.gains * 0 + np.array([0.9, 0, 0, 0.4, 0, 0]))
-    pool = Pool(1)
-    s = pool.add(live(rear_case(C.expert_smooth(TABLE, TIME))))
-    before = pool.advance(100, record=True)[s]
-    pool.set_table(s, strong.with_gains(strong.gains))
-    after = pool.advance(40, record=True)[s]
-    hard = Pool(1)
-    h = hard.add(live(rear_case(C.expert(TABLE))))
-    hard.advance(100)
-    hard.set_table(h, strong)
-    hard_after = hard.advance(1, record=True)[h]
-    jump_smooth = abs(after[0, L.R_UA] - before[-1, L.R_UA])
-    jump_hard = abs(hard_after[0, L.R_UA] - before[-1, L.R_UA])
-    assert jump_smooth < 0.2 * jump_hard
+    jumps = {}
+    for name, ctl in (("smooth", C.expert_smooth(TABLE, TIME)), ("hard", C.expert(TABLE))):
+        pool = Pool(1)
+        s = pool.add(live(rear_case(ctl)))
+        before = pool.advance(150, record=True)[s, -1]  # u_angular unsaturated here
+        pool.set_table(s, strong)
+        after = pool.advance(1, record=True)[s, 0]
+        assert after[L.R_RULE] == before[L.R_RULE]  # no rule switch: only the gains changed
+        jumps[name] = abs(after[L.R_UA] - before[L.R_UA])
+    assert jumps["hard"] > 0.02
+    assert jumps["smooth"] < 0.2 * jumps["hard"]
 
 
 def test_evaluate_gains_equals_a_batch_of_the_same_tables():
