@@ -4,7 +4,7 @@ For each control period (default 20 ms and 10 ms) and each number of running ses
 (1, 10, 60): the loop's tick lateness p50 / p99 / max over a window, and the server's CPU in
 cores (from /proc). Then telemetry: one websocket client per session, 60 sessions, at the
 default 30 Hz for 20 s: frames delivered against expected, and the latency (receipt minus
-the frame's `wall` time stamp, same machine) p50 / p99. Not a test: figures for README.
+the frame's `wall` time stamp, same machine) p50 / p99. Not a test: figures for docs/live.md.
 """
 
 from __future__ import annotations

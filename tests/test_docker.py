@@ -1,6 +1,6 @@
 """The Docker files, checked statically (a build takes minutes: scripts/docker-smoke builds
 and runs the image): hadolint finds nothing, and the Dockerfile, .dockerignore and
-compose.yaml say what README's "Teaching with Docker" promises."""
+compose.yaml say what docs/teaching.md's "Teaching with Docker" promises."""
 
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
-"""Behind a reverse proxy under a path prefix (README's nginx example: the proxy strips
-/lab and the app runs with EXPERTPID_ROOT_PATH=/lab): the API answers, and every URL the app
-writes (Location, the OpenAPI page's schema URL) carries the prefix."""
+"""Behind a reverse proxy under a path prefix (docs/teaching.md's nginx example: the proxy
+strips /lab and the app runs with EXPERTPID_ROOT_PATH=/lab): the API answers, and every URL
+the app writes (Location, the OpenAPI page's schema URL) carries the prefix."""
 
 from __future__ import annotations
 

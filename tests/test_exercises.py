@@ -46,7 +46,8 @@ def edited(**cells: dict[str, dict[str, float]]) -> dict[str, Any]:
     return doc
 
 
-# Solutions found with the engine (README, "Exercises"): each meets every goal of its exercise.
+# Solutions found with the engine (docs/teaching.md, "Exercises"): each meets every goal of its
+# exercise.
 SOLUTIONS = {
     "hand-over": edited(r0c1={"angular": {"kp": 0.3, "kd": 0.08}}),
     "less-overshoot": edited(r0c0={"angular": {"kp": 0.4, "kd": 0.08}}),

@@ -95,7 +95,7 @@ def test_the_3d_view_renders_in_its_frame(lab: tuple[Any, Any, str]) -> None:
 def test_a_rule_switch_is_marked_on_the_plot(lab: tuple[Any, Any, str]) -> None:
     page, log, _base = lab
     page.click("#start")
-    # The rear scenario switches rules within its first two seconds (README).
+    # The rear scenario switches rules within its first two seconds (docs/paper.md).
     page.wait_for_function("window.__lab.plots.switches.length > 0")
     mark = js(page, "window.__lab.plots.switches[0]")
     names = [c["name"] for row in js(page, "window.__lab.editor.draft.rules") for c in row]

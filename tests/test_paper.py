@@ -1,17 +1,13 @@
-"""The paper's claims as this simulation measures them, and README saying exactly that."""
-
-import re
-from pathlib import Path
+"""The paper's claims as this simulation measures them, and docs/paper.md saying exactly that."""
 
 import pytest
+from docs_support import FIGURES, block_pattern
 
 import kb
 from app.cli import main
 from sim.controllers import CONTROLLER_NAMES
 from sim.engine import Batch
 from sim.scenarios import RunSpec, build_case
-
-README = Path(__file__).resolve().parent.parent / "README.md"
 
 
 @pytest.fixture(scope="module")
@@ -46,10 +42,9 @@ def test_time_smoothing_also_halves_them():
 
 
 def _block(name):
-    text = README.read_text()
-    m = re.search(rf"<!-- {name} -->\n```\n(.*?)\n```\n<!-- /{name} -->", text, re.S)
-    assert m, f"README has no block {name}"
-    return m.group(1)
+    m = block_pattern(name).search(FIGURES.read_text())
+    assert m, f"{FIGURES.name} has no block {name}"
+    return m.group(2)
 
 
 def test_readme_shows_the_comparison_as_measured(capsys):
