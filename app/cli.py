@@ -18,6 +18,7 @@ from typing import Any
 from pydantic import ValidationError
 from pydantic.fields import FieldInfo
 
+from app.labels import METRIC_ROWS
 from app.options import MAX_PERIODS, RunOptions, check_periods
 from sim.controllers import CONTROLLER_NAMES
 
@@ -374,22 +375,6 @@ def _write_trace(batch: Any, case: Any, path: str) -> None:
         raise CliError(f"{path}: cannot write the trace: {exc.strerror}") from None
 
 
-METRIC_ROWS = (
-    ("historical average deviation", "average_deviation_m", "m"),
-    ("overshoot", "overshoot_m", "m"),
-    ("steady-state deviation", "steady_state_deviation_m", "m"),
-    ("time cost", "time_cost_s", "s"),
-    ("max control jump, linear", "max_control_jump.linear", ""),
-    ("max control jump, angular", "max_control_jump.angular", ""),
-    ("max jump at a switch, linear", "max_switch_jump.linear", ""),
-    ("max jump at a switch, angular", "max_switch_jump.angular", ""),
-    ("rule switches", "rule_switches", ""),
-    ("peak deviation", "peak_deviation_m", "m"),
-    ("final distance", "final_distance_m", "m"),
-    ("path length", "path_length_m", "m"),
-)
-
-
 def _metric(d: dict[str, Any], key: str) -> Any:
     for part in key.split("."):
         d = d[part]
@@ -406,11 +391,11 @@ def _fmt(v: Any, unit: str) -> str:
 
 def _table(columns: dict[str, dict[str, Any]]) -> str:
     names = list(columns)
-    width = max(len(r[0]) for r in METRIC_ROWS)
+    width = max(len(r.label) for r in METRIC_ROWS)
     lines = ["".ljust(width) + "".join(n.rjust(16) for n in names)]
-    for label, key, unit in METRIC_ROWS:
-        cells = "".join(_fmt(_metric(columns[n], key), unit).rjust(16) for n in names)
-        lines.append(label.ljust(width) + cells)
+    for r in METRIC_ROWS:
+        cells = "".join(_fmt(_metric(columns[n], r.key), r.unit).rjust(16) for n in names)
+        lines.append(r.label.ljust(width) + cells)
     return "\n".join(lines)
 
 

@@ -16,7 +16,7 @@ from fastapi import APIRouter, FastAPI
 from pydantic import BaseModel
 
 from app.access import announce_mode
-from app.api import compare, exercises, health, kbs, sessions, tune
+from app.api import compare, exercises, health, kbs, meta, sessions, tune
 from app.errors import StrictJSONResponse, install_error_handlers
 from app.exercises import ResultsBook, load_exercises
 from app.live.loop import TickLoop
@@ -27,6 +27,7 @@ from app.page import install_page
 from app.schemas import KnowledgeBaseWrite
 from app.settings import Settings
 from app.tune.jobs import TuneJobs
+from app.version import PROJECT_VERSION
 from kb.store import KnowledgeBaseStore
 
 DESCRIPTION = """\
@@ -132,7 +133,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     app = FastAPI(
         title="expert-PID tracking lab",
-        version="0.1.0",
+        version=PROJECT_VERSION,
         description=DESCRIPTION,
         lifespan=lifespan,
         separate_input_output_schemas=False,
@@ -143,6 +144,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     _document_schemas(app, [KnowledgeBaseWrite])
     install_error_handlers(app)
     app.include_router(health.router)
+    app.include_router(meta.router)
     app.include_router(kbs.router)
     app.include_router(sessions.router)
     app.include_router(sessions.stats_router)

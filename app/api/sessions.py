@@ -30,12 +30,12 @@ from app.live.sessions import (
 from app.live.telemetry import TelemetryHub
 from app.options import RunOptions
 from app.ratelimit import SESSION_RATE
+from app.version import PROJECT_VERSION
 from kb.document import KnowledgeBaseDocument, default_document, error_location
 from kb.store import DEFAULT_KB_ID, KnowledgeBaseStore, NotFound
 from sim import layout as L
 from sim.target import ScenarioError, parse_trajectory_csv
 
-PROJECT_VERSION = "0.1.0"
 ID_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
 MAX_CSV_BYTES = 8 * 1024 * 1024
 

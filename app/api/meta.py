@@ -1,0 +1,51 @@
+"""GET /api/meta: the constants the page needs (gain order, controllers, scenarios, metric
+labels, the run options' units and bounds), each defined once in Python and served, so that
+static/ never restates them."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter, Response
+
+from app.labels import METRIC_ROWS
+from app.options import RunOptions
+from app.version import PROJECT_VERSION
+from sim.controllers import CONTROLLER_NAMES
+from sim.expert import GAIN_NAMES
+from sim.target import BUILTIN
+
+router = APIRouter(prefix="/api", tags=["meta"])
+
+_BOUNDS = ("minimum", "maximum", "exclusiveMinimum", "exclusiveMaximum", "enum")
+
+
+def _options() -> dict[str, dict[str, Any]]:
+    schema = RunOptions.model_json_schema()
+    out: dict[str, dict[str, Any]] = {}
+    for name, prop in schema["properties"].items():
+        entry: dict[str, Any] = {
+            "unit": prop.get("unit", ""),
+            "default": prop.get("default"),
+            "help": prop.get("description", ""),
+        }
+        entry.update({k: prop[k] for k in _BOUNDS if k in prop})
+        out[name] = entry
+    return out
+
+
+def meta_document() -> dict[str, Any]:
+    return {
+        "version": PROJECT_VERSION,
+        "gain_names": list(GAIN_NAMES),
+        "controllers": list(CONTROLLER_NAMES),
+        "scenarios": list(BUILTIN),
+        "metrics": [row.to_dict() for row in METRIC_ROWS],
+        "options": _options(),
+    }
+
+
+@router.get("/meta", summary="The lab's constants: gain order, metric labels, option bounds")
+def get_meta(response: Response) -> dict[str, Any]:
+    response.headers["Cache-Control"] = "max-age=60"
+    return meta_document()
