@@ -19,6 +19,7 @@ from app.access import announce_mode
 from app.api import compare, exercises, health, kbs, meta, sessions, tune
 from app.errors import StrictJSONResponse, install_error_handlers
 from app.exercises import ResultsBook, load_exercises
+from app.live.downloads import Downloads
 from app.live.loop import TickLoop
 from app.live.sessions import SessionManager, UnknownSession
 from app.live.telemetry import TelemetryHub
@@ -62,23 +63,37 @@ def scene_view_factory() -> Callable[[str, Callable[[str, dict[str, Any]], None]
     return SceneView  # type: ignore[no-any-return,unused-ignore]
 
 
-def _viewer_router(app: FastAPI) -> APIRouter | None:
+def _viewer_router(app: FastAPI, settings: Settings) -> APIRouter | None:
     """The routes of the sessions' 3D views (app.live.viewer), when viser is installed."""
     try:
         from app.live.viewer import viewer_router  # type: ignore[import-not-found,unused-ignore]
     except ImportError:
         return None
 
+    def manager() -> SessionManager | None:
+        return getattr(app.state, "live", None)
+
     def get_view(session_id: str) -> Any:
-        manager: SessionManager | None = getattr(app.state, "live", None)
-        if manager is None:
-            return None
+        m = manager()
         try:
-            return manager.view_of(session_id)
+            return m.view(session_id) if m is not None else None
         except UnknownSession:
             return None
 
-    router: APIRouter = viewer_router(get_view)
+    def start_view(session_id: str) -> Any:  # in a worker thread
+        m = manager()
+        try:
+            return m.view_of(session_id) if m is not None else None
+        except (UnknownSession, TimeoutError):
+            return None
+
+    router: APIRouter = viewer_router(
+        get_view,
+        start_view=start_view,
+        max_upload_bytes=settings.max_body_bytes,
+        upload_timeout_s=settings.body_timeout_s,
+        max_connections_per_view=settings.max_clients_per_session,
+    )
     return router
 
 
@@ -105,6 +120,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 telemetry_hz=settings.telemetry_hz,
                 log_minutes=settings.log_minutes,
                 make_view=scene_view_factory() if settings.scene_view else None,
+                max_upload_bytes=settings.max_body_bytes,
             )
 
             def on_watchers(session_id: str, n: int) -> None:
@@ -113,12 +129,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                     s.watchers = n
 
             hub = TelemetryHub(asyncio.get_running_loop(), settings.telemetry_stall_s, on_watchers)
-            manager.publish = hub.publish
+            manager.publisher.send = hub.publish
             loop = TickLoop(settings.live_dt_s, manager.tick)
             # A thread waking for its tick waits for the GIL up to the switch interval (5 ms
             # by default) while another thread runs Python: keep it a small share of a period.
             sys.setswitchinterval(min(sys.getswitchinterval(), settings.live_dt_s / 20))
             app.state.live, app.state.hub, app.state.loop = manager, hub, loop
+            app.state.downloads = Downloads(settings.log_download_threads,
+                                            settings.log_downloads_open)  # fmt: skip
+            manager.start_threads()
             loop.start()
             try:
                 yield
@@ -149,7 +168,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(sessions.router)
     app.include_router(sessions.stats_router)
     app.include_router(exercises.router)
-    if settings.scene_view and (viewer := _viewer_router(app)) is not None:
+    if settings.scene_view and (viewer := _viewer_router(app, settings)) is not None:
         app.include_router(viewer)
     app.include_router(compare.router)
     install_page(app)

@@ -12,6 +12,17 @@ the connection that has waited longest for its request headers (an idle one: clo
 loses nothing); when every connection is busy with a request, the new one is refused with
 503. Each of these conditions is logged once when it starts (with a count when it recurs
 later), never once per connection.
+
+A websocket is an HTTP connection until its upgrade, and then no more: the header and body
+deadlines end at the upgrade (a websocket's own idle rule is uvicorn's ping and pong,
+`ws_ping_interval` / `ws_ping_timeout`), and it no longer counts toward `max_connections`.
+Websockets have their own bound, `max_websockets` (503 above it), and a share per client,
+`websockets_per_client` (429 above it), the client being `client_key(scope)`; so one
+client's websockets cannot lock out other clients' HTTP or websockets.
+
+This extends uvicorn's H11Protocol through names it does not publish (`UVICORN_NAMES`);
+`missing_uvicorn_names()` says which of them an installed uvicorn lacks (a test checks it,
+and pyproject.toml bounds uvicorn to the versions tested).
 """
 
 from __future__ import annotations
@@ -20,16 +31,64 @@ import asyncio
 import json
 import logging
 import time
+from collections import Counter
 from typing import Any
 
 import h11
-from uvicorn.protocols.http.h11_impl import H11Protocol
+from uvicorn.protocols.http.h11_impl import H11Protocol, RequestResponseCycle
 
 log = logging.getLogger("uvicorn.error")  # uvicorn configures its handler and level
 
 LINGER_S = 1.0
 _WAITING = "headers"
 _BODY = "body"
+
+
+UVICORN_NAMES: dict[str, tuple[str, ...]] = {
+    "H11Protocol": ("connections", "conn", "cycle", "scope", "transport", "loop",
+                    "ws_protocol_class", "client", "data_received", "connection_made",
+                    "connection_lost", "on_response_complete", "handle_websocket_upgrade"),
+    "RequestResponseCycle": ("response_started", "response_complete", "disconnected",
+                             "message_event"),
+    "h11.Connection": ("their_state", "trailing_data"),
+}  # fmt: skip
+"""What this module uses of uvicorn's HTTP protocol that uvicorn does not document."""
+
+
+def missing_uvicorn_names() -> list[str]:
+    """The names of UVICORN_NAMES the installed uvicorn lacks ('Class.name'); [] when all
+    are there. Instance attributes are read from instances made as uvicorn makes them."""
+    import uvicorn
+    from uvicorn.server import ServerState
+
+    loop = asyncio.new_event_loop()
+    try:
+        config = uvicorn.Config(app=_no_app, ws="websockets-sansio")
+        config.load()
+        proto = H11Protocol(config, ServerState(), {}, _loop=loop)
+        cycle = RequestResponseCycle(
+            scope={}, conn=proto.conn, transport=None, flow=None, logger=log,  # type: ignore[arg-type,typeddict-item]
+            access_logger=log, access_log=False, default_headers=[],
+            message_event=asyncio.Event(), on_response=lambda: None,
+        )  # fmt: skip
+    except Exception as exc:  # a signature changed: say which, in one line
+        return [f"H11Protocol / RequestResponseCycle as uvicorn makes them: {exc}"]
+    finally:
+        loop.close()
+    objects = {"H11Protocol": proto, "RequestResponseCycle": cycle, "h11.Connection": proto.conn}
+    return [f"{cls}.{name}" for cls, names in UVICORN_NAMES.items() for name in names
+            if not hasattr(objects[cls], name)]  # fmt: skip
+
+
+async def _no_app(scope: Any, receive: Any, send: Any) -> None:
+    return None
+
+
+def client_key(scope: dict[str, Any]) -> str:
+    """Who "the client" of a connection is, for its share of websockets: its peer address
+    for now (app.clients' signed client id replaces it)."""
+    client = scope.get("client")
+    return str(client[0]) if client else "unknown"
 
 
 def _raw_response(status: int, reason: str, detail: str) -> bytes:
@@ -69,12 +128,43 @@ class _LogOnce:
 
 
 def guarded_protocol(
-    header_timeout_s: float, body_timeout_s: float, max_connections: int
+    header_timeout_s: float,
+    body_timeout_s: float,
+    max_connections: int,
+    max_websockets: int = 1000,
+    websockets_per_client: int = 200,
 ) -> type[H11Protocol]:
     """A protocol class for `uvicorn.Config(http=...)`; one per server (it holds the
-    registry of connections waiting for headers and the log state)."""
+    registry of connections waiting for headers, the websockets open, and the log state)."""
 
     waiting: dict[GuardedH11Protocol, float] = {}  # insertion order: oldest first
+    websockets: dict[Any, str] = {}  # websocket protocol -> its client's key
+    per_client: Counter[str] = Counter()
+    ws_classes: dict[type, type] = {}
+    websocket_refusals = _LogOnce(
+        f"{max_websockets} websockets open (EXPERTPID_MAX_WEBSOCKETS): refused a new one with 503"
+    )
+    share_refusals = _LogOnce(
+        f"a client has {websockets_per_client} websockets open "
+        "(EXPERTPID_WEBSOCKETS_PER_CLIENT): refused its next one with 429"
+    )
+
+    def tracked(ws_class: type) -> type:
+        """The websocket protocol class, untracking its connections when they end."""
+        if ws_class not in ws_classes:
+
+            class TrackedWebSocket(ws_class):
+                def connection_lost(self, exc: Exception | None) -> None:
+                    key = websockets.pop(self, None)
+                    if key is not None:
+                        per_client[key] -= 1
+                        if per_client[key] <= 0:
+                            del per_client[key]
+                    super().connection_lost(exc)
+
+            ws_classes[ws_class] = TrackedWebSocket
+        return ws_classes[ws_class]
+
     header_timeouts = _LogOnce(
         f"closed a connection whose request headers did not arrive within {header_timeout_s:g} s"
     )
@@ -96,12 +186,15 @@ def guarded_protocol(
             self._timer: asyncio.TimerHandle | None = None
             self._phase: str | None = None
             self._answered = False  # an answer of ours is out; what arrives is dropped
+            self._upgraded = False  # a websocket now: no more of this protocol's timers
+            if self.ws_protocol_class is not None:
+                self.ws_protocol_class = tracked(self.ws_protocol_class)
 
         # -- the connection bound -------------------------------------------------------
 
         def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
             super().connection_made(transport)
-            if len(self.connections) > max_connections:
+            if len(self.connections) - len(websockets) > max_connections:
                 idle = next((p for p in waiting if p is not self), None)
                 if idle is not None:
                     evictions.hit()
@@ -126,10 +219,36 @@ def guarded_protocol(
         # -- the timers -----------------------------------------------------------------
 
         def data_received(self, data: bytes) -> None:
-            if self._answered:
+            if self._answered or self._upgraded:
                 return
             super().data_received(data)
             self._follow()
+
+        # -- websockets -----------------------------------------------------------------
+
+        def handle_websocket_upgrade(self, event: h11.Request) -> None:
+            """The request's deadlines end here; the websocket counts toward its own bounds
+            (refused with 503 or 429 instead of upgrading when they are reached)."""
+            self._disarm()
+            key = client_key(dict(self.scope))
+            if len(websockets) >= max_websockets:
+                websocket_refusals.hit()
+                self._close(_raw_response(503, "Service Unavailable",
+                                          "(connection): the server has as many websockets "
+                                          "open as it takes; retry later"))  # fmt: skip
+                return
+            if per_client[key] >= websockets_per_client:
+                share_refusals.hit()
+                self._close(_raw_response(429, "Too Many Requests",
+                                          f"(connection): this client has {per_client[key]} "
+                                          "websockets open; close some first"))  # fmt: skip
+                return
+            self._upgraded = True
+            super().handle_websocket_upgrade(event)
+            ws = self.transport.get_protocol()
+            if ws is not self:  # its connection_lost untracks it
+                websockets[ws] = key
+                per_client[key] += 1
 
         def on_response_complete(self) -> None:
             super().on_response_complete()
@@ -137,7 +256,7 @@ def guarded_protocol(
 
         def _follow(self) -> None:
             """Arm or clear the timers after h11 has taken what arrived."""
-            if self.transport.is_closing():
+            if self._upgraded or self.transport.is_closing():
                 return
             theirs = self.conn.their_state
             if theirs is h11.IDLE:
@@ -170,7 +289,7 @@ def guarded_protocol(
 
         def _expired(self, phase: str) -> None:
             self._timer = None
-            if self.transport.is_closing():
+            if self._upgraded or self.transport.is_closing():
                 return
             answer = None
             if self.cycle is None or not self.cycle.response_started:
@@ -206,4 +325,5 @@ def guarded_protocol(
                 self.transport.write_eof()
             self.loop.call_later(LINGER_S, self.transport.close)
 
+    GuardedH11Protocol.websockets = websockets  # type: ignore[attr-defined]  # for tests
     return GuardedH11Protocol

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import sys
+from typing import Any
 
 import uvicorn
 from pydantic import ValidationError
@@ -16,29 +17,64 @@ from kb.store import KnowledgeBaseStore, StoreError, normalize_db_url
 
 FILES_IN_RESERVE = 64
 """Open files kept for the database, the log and the listening socket."""
+WS_MAX_MESSAGE_BYTES = 1 << 20
+"""Largest websocket message a client may send: a 3D view's upload comes in parts of 512 KiB
+(telemetry clients send nothing that matters)."""
 
 
-def connection_bound(settings: Settings) -> int:
-    """EXPERTPID_MAX_CONNECTIONS, capped below the soft limit of open files (RLIMIT_NOFILE)
-    so that accept() never fails with "Too many open files"."""
+def connection_bounds(settings: Settings) -> tuple[int, int]:
+    """(HTTP connections, websockets): EXPERTPID_MAX_CONNECTIONS and EXPERTPID_MAX_WEBSOCKETS,
+    scaled down together below the soft limit of open files (RLIMIT_NOFILE) so that accept()
+    never fails with "Too many open files"."""
+    http, ws = settings.max_connections, settings.max_websockets
     try:
         import resource
 
         soft, _hard = resource.getrlimit(resource.RLIMIT_NOFILE)
     except (ImportError, OSError):
-        return settings.max_connections
+        return http, ws
     if soft == resource.RLIM_INFINITY:
-        return settings.max_connections
-    cap = max(1, soft - FILES_IN_RESERVE)
-    if settings.max_connections > cap:
+        return http, ws
+    cap = max(2, soft - FILES_IN_RESERVE)
+    if http + ws > cap:
+        http_cap = max(1, http * cap // (http + ws))
+        ws_cap = max(1, cap - http_cap)
         logging.getLogger("uvicorn.error").warning(
-            "EXPERTPID_MAX_CONNECTIONS=%d is above what %d open files allow: %d connections",
-            settings.max_connections,
-            soft,
-            cap,
-        )
-        return cap
-    return settings.max_connections
+            "EXPERTPID_MAX_CONNECTIONS=%d and EXPERTPID_MAX_WEBSOCKETS=%d are above what %d "
+            "open files allow: %d connections and %d websockets",
+            http, ws, soft, http_cap, ws_cap,
+        )  # fmt: skip
+        return http_cap, ws_cap
+    return http, ws
+
+
+def connection_bound(settings: Settings) -> int:
+    """The HTTP connections of connection_bounds."""
+    return connection_bounds(settings)[0]
+
+
+def uvicorn_config(app: Any, settings: Settings, **overrides: Any) -> uvicorn.Config:
+    """uvicorn's configuration for the app: the guarded HTTP protocol (app.protocol), the
+    websockets' own bounds and pings. `expertpid serve` and the tests' servers use it."""
+    http, ws = connection_bounds(settings)
+    options: dict[str, Any] = {
+        "host": settings.host,
+        "port": settings.port,
+        "log_level": settings.log_level.lower(),
+        "root_path": settings.root_path,
+        "http": guarded_protocol(
+            settings.header_timeout_s, settings.body_timeout_s, http, ws,
+            settings.websockets_per_client,
+        ),
+        "ws": "websockets-sansio",
+        "ws_max_size": WS_MAX_MESSAGE_BYTES,
+        # A websocket's idle rule: a client that stops answering pings is closed by uvicorn
+        # (one that stops reading, by the telemetry hub); no other timer ends it.
+        "ws_ping_interval": settings.ws_ping_interval_s,
+        "ws_ping_timeout": settings.ws_ping_timeout_s,
+        **overrides,
+    }  # fmt: skip
+    return uvicorn.Config(app, **options)
 
 
 def serve(host: str | None = None, port: int | None = None, db_url: str | None = None) -> int:
@@ -79,23 +115,7 @@ def serve(host: str | None = None, port: int | None = None, db_url: str | None =
         )
         return 2
     app = create_app(settings)
-    config = uvicorn.Config(
-        app,
-        host=settings.host,
-        port=settings.port,
-        log_level=settings.log_level.lower(),
-        root_path=settings.root_path,
-        http=guarded_protocol(
-            settings.header_timeout_s, settings.body_timeout_s, connection_bound(settings)
-        ),
-        # Telemetry clients send nothing that matters: small messages only. A client that
-        # stops answering pings is closed by uvicorn (one that stops reading, by the hub).
-        ws="websockets-sansio",
-        ws_max_size=65536,
-        ws_ping_interval=20.0,
-        ws_ping_timeout=20.0,
-    )
-    server = uvicorn.Server(config)
+    server = uvicorn.Server(uvicorn_config(app, settings))
     try:
         server.run()
     except SystemExit as exc:  # uvicorn exits when it cannot bind (its log says why)

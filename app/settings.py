@@ -51,8 +51,32 @@ class Settings(BaseSettings):
         1000,
         ge=1,
         le=1_000_000,
-        description="connections open at once; above it the one idle longest is closed, or "
-        "the new one refused with 503 (capped below the process's open-file limit)",
+        description="HTTP connections open at once (websockets not counted); above it the one "
+        "idle longest is closed, or the new one refused with 503 (capped below the process's "
+        "open-file limit)",
+    )
+    max_websockets: int = Field(
+        1000,
+        ge=1,
+        le=1_000_000,
+        description="websockets open at once (telemetry, 3D views, tuning events); a new one "
+        "above it is refused with 503",
+    )
+    websockets_per_client: int = Field(
+        200,
+        ge=1,
+        le=1_000_000,
+        description="websockets one client may have open at once; a new one above it is "
+        "refused with 429",
+    )
+    ws_ping_interval_s: float = Field(
+        20.0, gt=0, le=3600, description="a websocket is pinged this often [s]"
+    )
+    ws_ping_timeout_s: float = Field(
+        20.0,
+        gt=0,
+        le=3600,
+        description="a websocket whose client does not answer a ping within this is closed [s]",
     )
     validation_threads: int = Field(
         2,
@@ -105,6 +129,15 @@ class Settings(BaseSettings):
     )
     log_minutes: float = Field(
         5.0, gt=0, le=600, description="a session's run log keeps this many simulated minutes"
+    )
+    log_download_threads: int = Field(
+        2, ge=1, le=64, description="worker threads writing run-log files (CSV, MCAP) at once"
+    )
+    log_downloads_open: int = Field(
+        32,
+        ge=1,
+        le=10_000,
+        description="run-log downloads under way at once; beyond: 503 with Retry-After",
     )
     scene_view: bool = Field(
         True, description="serve each session's viser 3D view (off in tests unless asked)"

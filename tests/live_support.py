@@ -13,6 +13,7 @@ import uvicorn
 
 from app.live.sessions import SessionManager
 from app.main import create_app
+from app.server import uvicorn_config
 from app.settings import Settings
 
 
@@ -34,9 +35,22 @@ class FakeClock:
         self.now_s += seconds
 
 
+def on_tick(manager: SessionManager, session_id: str, fn: Any, timeout_s: float = 10.0) -> None:
+    """Run fn(world, slot) on the live loop's thread between two steps, for the session's
+    slot (as a diverging model, a tool, would act), and wait for it."""
+    from concurrent.futures import Future
+
+    from app.live.commands import Call
+
+    done: Future[None] = Future()
+    manager.queue.put(Call(session_id, fn, future=done))
+    done.result(timeout_s)
+
+
 class LiveServer:
     """The app under a real uvicorn server on a free port, in a thread of the test process
-    (so a test can reach the session manager too)."""
+    (so a test can reach the session manager too), configured as `expertpid serve` runs it
+    (the guarded protocol, the websockets' bounds and pings)."""
 
     def __init__(self, tmp_path: Path, send_buffer: int | None = None, **settings: Any) -> None:
         """send_buffer: the server sockets' SO_SNDBUF [bytes] (small: a client that does not
@@ -44,9 +58,8 @@ class LiveServer:
         base = {"db_url": f"sqlite:///{tmp_path / 'live.db'}", "scene_view": False}
         self.settings = Settings(**{**base, **settings})
         self.app = create_app(self.settings)
-        config = uvicorn.Config(
-            self.app, host="127.0.0.1", port=0, log_level="warning", ws="websockets-sansio"
-        )
+        config = uvicorn_config(self.app, self.settings, host="127.0.0.1", port=0,
+                                log_level="warning")  # fmt: skip
         self.server = uvicorn.Server(config)
         sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)

@@ -6,6 +6,7 @@ the list of every session is the instructor's. Without a token the app is open a
 from __future__ import annotations
 
 import logging
+import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -164,12 +165,12 @@ def test_the_list_shows_a_draft_by_its_hash_and_the_running_metrics(guarded: Tes
     draft = table1()
     draft["rules"][0][2]["angular"]["kp"] = 0.7
     sha = guarded.put(f"/api/sessions/{sid}/kb", json=draft).json()["kb"]["sha256"]
-    manager = guarded.app.state.live  # type: ignore[attr-defined]
-    slot = manager.sessions[sid].slot
-    with manager.lock:  # a few control periods, without waiting for the clock
-        manager.pool.resume(slot)
-        manager.pool.advance(5)
-        manager.pool.pause(slot)
+    assert guarded.post(f"/api/sessions/{sid}/start").status_code == 200
+    deadline = time.monotonic() + 30
+    while guarded.get(f"/api/sessions/{sid}").json()["t"] < 0.1:  # a few control periods
+        assert time.monotonic() < deadline
+        time.sleep(0.02)
+    assert guarded.post(f"/api/sessions/{sid}/pause").status_code == 200
     [item] = guarded.get("/api/sessions", headers=INSTRUCTOR).json()["items"]
     assert item["kb"]["sha256"] == sha and item["kb"]["kb_id"] is None
     assert item["metrics"]["duration_s"] > 0

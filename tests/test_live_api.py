@@ -15,7 +15,7 @@ from typing import Any
 
 import httpx
 import pytest
-from live_support import LiveServer
+from live_support import LiveServer, on_tick
 from mcap.reader import make_reader
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import ClientConnection, connect
@@ -177,8 +177,10 @@ def test_a_failing_step_stops_that_session_only(server: LiveServer, http: httpx.
         http.post(f"/api/sessions/{bad['id']}/start")
         http.post(f"/api/sessions/{good['id']}/start")
         until(ws, is_frame(0.1))
-        with m.lock:  # the robot's state blows up (as a diverging model would)
-            m.pool.state[m.sessions[bad["id"]].slot, L.S_X] = math.nan
+        # the robot's state blows up (as a diverging model would)
+        on_tick(
+            m, bad["id"], lambda world, slot: world.pool.state.__setitem__((slot, L.S_X), math.nan)
+        )
         event, _ = until(ws, lambda msg: msg.get("kind") == "error")
         assert "not finite" in event["message"]
         got = http.get(f"/api/sessions/{bad['id']}").json()

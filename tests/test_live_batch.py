@@ -12,7 +12,7 @@ from live_support import FakeClock
 import kb
 from app.cli import main
 from app.live.loop import TickLoop
-from app.live.runlog import write_csv
+from app.live.runlog import csv_pieces, write_csv
 from app.live.sessions import KnowledgeBase, SessionManager
 from app.options import RunOptions
 from sim import layout as L
@@ -43,11 +43,12 @@ def test_a_live_session_gives_the_trajectory_of_expertpid_run(
     opts = RunOptions.model_validate(options)
     clock = FakeClock()
     manager = SessionManager(0.02, clock=clock)
-    s = manager.create(opts, 1.0, table1())
-    manager.start(s.id)
+    rec, _ = manager.create(opts, 1.0, table1())
+    manager.start(rec.id)  # both applied by the first tick, before it steps
     loop = TickLoop(0.02, manager.tick, clock=clock, sleep=clock.sleep)
     n = round(opts.duration_s / 0.02)
     loop.run(max_ticks=n + 5)  # the case ends at its duration: the session pauses there
+    s = manager.read(rec.id).view
     assert s.state == "paused"
     rows = s.log.rows()
     assert len(rows) == n
@@ -56,21 +57,26 @@ def test_a_live_session_gives_the_trajectory_of_expertpid_run(
     batch = simulate(build_case(spec, table1().table, resolve(spec.scenario, spec.seed)))
     expected = np.column_stack([batch.trace.columns[f] for f in L.REC_FIELDS])
     assert np.array_equal(rows[:, : L.N_REC], expected)  # bit for bit
-    assert manager.pool.metrics_of(s.slot) == batch.metrics
+    slot = manager.world.pool.slots[0]
+    assert manager.world.pool.metrics_of(slot) == batch.metrics
     as_json = {k: v for k, v in batch.metrics.to_dict().items()}
-    assert manager.metrics_of(s) == as_json  # what frames carry: Metrics.to_dict()
+    assert manager.metrics([s])[0] == as_json  # what frames carry: Metrics.to_dict()
 
     trace = tmp_path / "trace.csv"
     assert main(["run", *argv, "--trace", str(trace)]) == 0
     assert write_csv(rows, s.log.names).encode() == trace.read_bytes()
+    # and the file a download streams, piece by piece, is the same file
+    pieces = list(csv_pieces(s.log.blocks(rows=300), s.log.names))
+    assert len(pieces) > 1 and b"".join(pieces) == trace.read_bytes()
 
 
 def test_at_half_speed_a_session_advances_every_other_tick() -> None:
     clock = FakeClock()
     manager = SessionManager(0.02, clock=clock)
-    s = manager.create(RunOptions(), 0.5, table1())
+    s, _ = manager.create(RunOptions(), 0.5, table1())
     manager.start(s.id)
-    fast = manager.create(RunOptions(), 10.0, table1())
+    fast, _ = manager.create(RunOptions(), 10.0, table1())
     manager.start(fast.id)
     TickLoop(0.02, manager.tick, clock=clock, sleep=clock.sleep).run(max_ticks=100)
-    assert len(s.log) == 50 and len(fast.log) == 1000
+    assert len(manager.read(s.id).view.log) == 50
+    assert len(manager.read(fast.id).view.log) == 1000

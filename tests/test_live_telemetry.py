@@ -80,22 +80,25 @@ def table1() -> KnowledgeBase:
 def test_idle_sessions_expire_and_watched_ones_do_not() -> None:
     clock = FakeClock()
     m = SessionManager(0.02, idle_s=60.0, max_sessions=2, clock=clock)
-    idle = m.create(RunOptions(), 1.0, table1())
-    watched = m.create(RunOptions(), 1.0, table1())
+    idle, _ = m.create(RunOptions(), 1.0, table1())
+    watched, _ = m.create(RunOptions(), 1.0, table1())
     watched.watchers = 1
     with pytest.raises(SessionLimit) as full:
         m.create(RunOptions(), 1.0, table1())
     assert full.value.retry_after_s == 60
-    clock.advance(30.0)
     m.tick()
-    m.get(idle.id)  # a request keeps a session alive
+    clock.advance(30.0)
+    m.housekeeping()
+    m.read(idle.id)  # a request keeps a session alive
     clock.advance(59.0)
+    m.housekeeping()
     m.tick()
     assert set(m.sessions) == {idle.id, watched.id}
     clock.advance(2.0)
+    m.housekeeping()
     m.tick()
-    assert set(m.sessions) == {watched.id}
-    assert m.pool.cases[idle.slot] is None  # its slot is free again
+    assert set(m.sessions) == {watched.id} and set(m.snapshot().sessions) == {watched.id}
+    assert len(m.world.pool.slots) == 1  # its slot is free again
     m.create(RunOptions(), 1.0, table1())
 
 

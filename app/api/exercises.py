@@ -10,8 +10,7 @@ from fastapi import APIRouter, Path, Request
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from app.access import INSTRUCTOR_RESPONSES, InstructorOnly
-from app.api.kbs import _parse_json_body, strict_document
-from app.api.sessions import _problems
+from app.api.deps import json_object, off_the_loop, strict_document, validation_problems
 from app.errors import BODY_RESPONSES, COMMON_RESPONSES, ApiError, Problem
 from app.exercises import (
     Exercise,
@@ -124,18 +123,19 @@ async def check_exercise(exercise_id: ExerciseId, request: Request) -> dict[str,
     (or the session id)."""
     ex = _exercise(request, exercise_id)
     raw = await request.body()
-    data = _parse_json_body(raw, empty=(422, "(body): a JSON object is required"), merge=True)
-    if not isinstance(data, dict):
-        raise ApiError(422, ["(body): must be a JSON object"])
-    try:
-        body = CheckRequest.model_validate(data)
-    except ValidationError as exc:
-        raise ApiError(422, _problems(exc)) from None
+
+    def parse() -> CheckRequest:
+        try:
+            return CheckRequest.model_validate(json_object(raw))
+        except ValidationError as exc:
+            raise ApiError(422, validation_problems(exc)) from None
+
+    body = await off_the_loop(request, parse)
     kb: KnowledgeBase
     if body.session_id is not None:
         m: SessionManager = request.app.state.live
         try:
-            kb = m.get(body.session_id).kb
+            kb = m.registry.touch(body.session_id).settings.kb
         except UnknownSession:
             raise ApiError(
                 404, [f"session_id: no session {body.session_id!r} (it may have expired)"]

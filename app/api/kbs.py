@@ -3,19 +3,26 @@ inference. Every write to an existing knowledge base needs If-Match (428 without
 
 from __future__ import annotations
 
-import json
 import math
 import re
-from collections.abc import Callable
-from typing import Annotated, Any, TypeVar
+from typing import Annotated, Any
 
 from anyio import to_thread
 from fastapi import APIRouter, Path, Query, Request, Response
-from pydantic import BeforeValidator, ValidationError
+from pydantic import BeforeValidator
 from starlette.convertors import StringConvertor, register_url_convertor
 
 from app.access import INSTRUCTOR_RESPONSES, InstructorOnly
-from app.api.deps import Precondition, Store, quote_etag
+from app.api.deps import (
+    Precondition,
+    Store,
+    off_the_loop,
+    quote_etag,
+    strict_document,
+)
+from app.api.deps import check_read_only as _check_read_only
+from app.api.deps import document_from_body as _document_from_body
+from app.api.deps import parse_json_body as _parse_json_body
 from app.errors import (
     BODY_RESPONSES,
     COMMON_RESPONSES,
@@ -33,7 +40,6 @@ from app.schemas import (
     KnowledgeBaseRead,
     KnowledgeBaseSummary,
     MatchedRule,
-    ReadOnlySent,
     Smoothing,
     VersionList,
     VersionRead,
@@ -42,10 +48,7 @@ from app.schemas import (
 )
 from kb.document import (
     KnowledgeBaseDocument,
-    KnowledgeBaseError,
-    describe_validation_error,
     dump_document,
-    impossible_shape,
 )
 from kb.store import DEFAULT_KB_ID, StoredKnowledgeBase, VersionInfo
 from sim.expert import infer, wrap_angle
@@ -67,8 +70,6 @@ WRITE = [InstructorOnly]
 
 ID_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
 MAX_VERSION = 2**31 - 1
-MAX_NESTING = 32  # a knowledge base nests 5 deep; deeper is not one
-T = TypeVar("T")
 MIN_DISTANCE_BAND_M = 1e-6
 """Narrower smoothing bands are refused: their weight cubics (~1/width^3) overflow."""
 MIN_ANGLE_BAND_DEG = math.degrees(1e-6)
@@ -173,90 +174,10 @@ def _created(response: Response, request: Request, kb: StoredKnowledgeBase) -> K
     return _with_etag(response, kb)
 
 
-def strict_document(data: Any, source: str) -> KnowledgeBaseDocument:
-    """Validate without type coercion: "0.3" is not a gain, 1 is not "1" (the OpenAPI schema
-    says number, and a client sending a string has a bug worth hearing about)."""
-    if not isinstance(data, dict):
-        raise ApiError(422, ["(body): must be a JSON object"])
-    try:
-        return KnowledgeBaseDocument.model_validate(data, strict=True)
-    except ValidationError as exc:
-        raise KnowledgeBaseError(source, describe_validation_error(exc)) from None
-
-
-def _check_read_only(data: dict[str, Any], kb_id: str | None) -> None:
-    sent = data.get("id")
-    if kb_id is not None and sent is not None and sent != kb_id:
-        raise ApiError(
-            422, [f"id: is read-only and must match the path ({kb_id!r}), or be left out"]
-        )
-
-
-UTF8_BOM = b"\xef\xbb\xbf"
-
-
-def _parse_json_body(
-    raw: bytes, *, empty: tuple[int, str] | None = None, merge: bool = False
-) -> Any:
-    """A JSON body, by one rule for every endpoint that takes one: UTF-8 (RFC 8259), a
-    leading byte order mark ignored; UTF-16 or UTF-32 is refused.
-
-    NaN and infinities parse here and are rejected by the document's validation, which names
-    the field they are in."""
-    raw = raw.removeprefix(UTF8_BOM)
-    if raw.startswith((b"\xff\xfe", b"\xfe\xff")) or b"\x00" in raw[:4]:
-        raise ApiError(400, ["(body): not UTF-8 text (UTF-16 or UTF-32; JSON is UTF-8)"])
-    try:
-        text = raw.decode("utf-8")
-    except UnicodeDecodeError:
-        raise ApiError(400, ["(body): not UTF-8 text"]) from None
-    if not text.strip():
-        status, problem = empty or (400, "(body): empty; a JSON document is required")
-        raise ApiError(status, [problem])
-    if not merge and (too_big := impossible_shape(raw)):
-        raise ApiError(422, [too_big])
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise ApiError(
-            400,
-            [f"(body): not valid JSON at line {exc.lineno}, column {exc.colno} ({exc.msg})"],
-        ) from None
-    except RecursionError:
-        raise ApiError(400, ["(body): nested too deeply to be a knowledge base"]) from None
-    except ValueError as exc:  # e.g. an integer with too many digits
-        raise ApiError(400, [f"(body): {exc}"]) from None
-    if merge and _object_depth(data) > MAX_NESTING:  # merge_patch recurses into objects
-        raise ApiError(400, ["(body): nested too deeply to be a knowledge base"])
-    return data
-
-
 def _is_json(request: Request) -> bool:
     media = request.headers.get("content-type", "").split(";")[0].strip().lower()
     return media == "application/json" or (media.startswith("application/") and
                                             media.endswith("+json"))  # fmt: skip
-
-
-def _document_from_body(raw: bytes, kb_id: str | None, source: str) -> KnowledgeBaseDocument:
-    """Parse and validate a POST or PUT body, once: the read-only fields GET adds are checked
-    (`id` must match the path) and dropped, the rest is the document, validated strictly."""
-    data = _parse_json_body(raw, empty=(422, "(body): a JSON document is required"))
-    if not isinstance(data, dict):
-        raise ApiError(422, ["(body): must be a JSON object"])
-    sent = {k: data[k] for k in READ_ONLY_FIELDS if k in data}
-    try:
-        ReadOnlySent.model_validate(sent)
-    except ValidationError as exc:
-        raise KnowledgeBaseError(source, describe_validation_error(exc)) from None
-    _check_read_only(data, kb_id)
-    return strict_document({k: v for k, v in data.items() if k not in READ_ONLY_FIELDS}, source)
-
-
-async def off_the_loop(request: Request, work: Callable[[], T]) -> T:
-    """Run CPU-bound work (parsing and validating a body) in a worker thread, a few at a time
-    (app.state.validation_limiter), so that the event loop keeps answering meanwhile."""
-    limiter = getattr(request.app.state, "validation_limiter", None)
-    return await to_thread.run_sync(work, limiter=limiter)
 
 
 async def document_body(
@@ -266,18 +187,6 @@ async def document_body(
         raise ApiError(422, ["(body): must be a JSON object (Content-Type: application/json)"])
     raw = await request.body()
     return await off_the_loop(request, lambda: _document_from_body(raw, kb_id, source))
-
-
-def _object_depth(data: Any) -> int:
-    """How deep objects nest in objects (what merge_patch recurses into); lists are not
-    walked, so that a large table costs nothing here."""
-    deepest, stack = 0, [(data, 1)]
-    while stack:
-        node, d = stack.pop()
-        if isinstance(node, dict):
-            deepest = max(deepest, d)
-            stack.extend((v, d + 1) for v in node.values() if isinstance(v, dict))
-    return deepest
 
 
 def merge_patch(target: Any, patch: Any) -> Any:

@@ -1,26 +1,44 @@
 """/api/sessions: live sessions, one real-time simulation each (app/live). Create, read,
 start, pause, reset, change settings, apply a knowledge base, hold the UAV, upload a
-scenario, download the run log (CSV, MCAP), delete; telemetry over a websocket."""
+scenario, download the run log (CSV, MCAP), delete; telemetry over a websocket.
+
+Every body is parsed and validated in a worker thread (`off_the_loop`), every case built
+there too; the change then reaches the live loop as one command, and the answer waits for
+the tick that applied it (`applied`), reading the snapshot that tick published.
+"""
 
 from __future__ import annotations
 
+import asyncio
 import time
-from typing import Annotated, Any
+from collections.abc import Callable
+from concurrent.futures import Future
+from dataclasses import replace
+from typing import Annotated, Any, TypeVar
 
-from anyio import to_thread
-from fastapi import APIRouter, Body, Depends, Query, Request, Response, WebSocket
+from fastapi import APIRouter, Depends, Query, Request, Response, WebSocket
+from fastapi.responses import StreamingResponse
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from app.access import INSTRUCTOR_RESPONSES, InstructorOnly
-from app.api.kbs import _document_from_body, _parse_json_body, off_the_loop
+from app.api.deps import (
+    document_from_body,
+    json_object,
+    off_the_loop,
+    parse_json_body,
+    validation_problems,
+)
 from app.errors import BODY_RESPONSES, COMMON_RESPONSES, ApiError, Problem, problem_response
-from app.live.runlog import write_csv, write_mcap
+from app.live.cases import LiveSettings
+from app.live.downloads import Busy, Downloads
+from app.live.runlog import csv_pieces, mcap_pieces
 from app.live.sessions import (
     MAX_RTF,
     MIN_RTF,
     BadSetting,
     KnowledgeBase,
-    Session,
+    QueueFull,
+    SessionInfo,
     SessionLimit,
     SessionManager,
     UnknownSession,
@@ -31,13 +49,14 @@ from app.live.telemetry import TelemetryHub
 from app.options import RunOptions
 from app.ratelimit import SESSION_RATE
 from app.version import PROJECT_VERSION
-from kb.document import KnowledgeBaseDocument, default_document, error_location
+from kb.document import KnowledgeBaseDocument, default_document
 from kb.store import DEFAULT_KB_ID, KnowledgeBaseStore, NotFound
-from sim import layout as L
 from sim.target import ScenarioError, parse_trajectory_csv
 
 ID_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
-MAX_CSV_BYTES = 8 * 1024 * 1024
+APPLY_TIMEOUT_S = 10.0
+"""How long a request waits for the live loop to apply its change (503 beyond)."""
+T = TypeVar("T")
 
 router = APIRouter(prefix="/api/sessions", tags=["live sessions"], responses=COMMON_RESPONSES)
 stats_router = APIRouter(prefix="/api/live", tags=["live sessions"], responses=COMMON_RESPONSES)
@@ -93,8 +112,20 @@ class SessionRead(BaseModel):
     metrics: dict[str, Any] = Field(description="running metrics since the last reset")
     log: RunLogInfo
     viewer_url: str
+    watch_url: str = Field(description="the 3D view, read-only (the instructor's watch)")
     telemetry_url: str
     project_version: str
+
+
+class Window(BaseModel):
+    """Counts over the last window_s seconds, beside the totals since the start."""
+
+    seconds: float
+    ticks: int
+    late: int
+    missed: int
+    errors: int
+    telemetry: dict[str, int]
 
 
 class LiveStats(BaseModel):
@@ -109,7 +140,11 @@ class LiveStats(BaseModel):
     lateness_ms: dict[str, float]
     duration_ms: dict[str, float]
     telemetry: dict[str, int]
+    window: Window | None = Field(description="the counts over the window (with window_s)")
     session_errors: int
+    commands: dict[str, int] = Field(description="applied, failed, waiting, refused (totals)")
+    publisher: dict[str, int] = Field(description="frames built, events dropped (totals)")
+    downloads: dict[str, int] = Field(description="run-log downloads: active, served, refused")
 
 
 def get_manager(request: Request) -> SessionManager:
@@ -120,41 +155,87 @@ def get_manager(request: Request) -> SessionManager:
 Manager = Annotated[SessionManager, Depends(get_manager)]
 
 
-def _read(m: SessionManager, s: Session) -> SessionRead:
-    with m.lock:
-        rows = len(s.log)
-        first = s.log.rows()[:1] if rows else None
-        return SessionRead(
-            id=s.id,
-            state=s.state,
-            error=s.error,
-            t=m.pool.time_s(s.slot),
-            settings=m.settings_of(s),
-            kb=s.kb.provenance(),
-            uav_held=list(s.held) if s.held is not None else None,
-            metrics=m.metrics_of(s),
-            log=RunLogInfo(
-                rows=rows,
-                from_s=float(first[0, L.R_T]) if first is not None else None,
-                to_s=float(s.last_row[L.R_T]) if s.last_row is not None else None,
-                truncated=s.log.truncated(),
-                keeps_minutes=m.log_minutes,
-            ),
-            viewer_url=f"/viser/{s.id}/",
-            telemetry_url=f"/api/sessions/{s.id}/telemetry",
-            project_version=PROJECT_VERSION,
-        )
+# --- between the routes and the live loop -------------------------------------------------
 
 
 def _missing(session_id: str) -> ApiError:
     return ApiError(404, [f"session_id (path parameter): no session {session_id!r}"])
 
 
-def _session(m: SessionManager, session_id: str) -> Session:
+def _refusal(session_id: str, exc: Exception) -> ApiError:
+    """The answer for what the live side refused."""
+    if isinstance(exc, UnknownSession):
+        return _missing(session_id)
+    if isinstance(exc, BadSetting):
+        return ApiError(exc.status, exc.problems)
+    if isinstance(exc, QueueFull):
+        return ApiError(503, [f"(request): {exc}; try again"], {"Retry-After": "1"})
+    if isinstance(exc, SessionLimit):
+        return ApiError(
+            429, [f"(request): {exc}; try again later"], {"Retry-After": str(exc.retry_after_s)}
+        )
+    raise exc
+
+
+async def prepared(request: Request, session_id: str, work: Callable[[], T]) -> T:
+    """work() (parsing, building a case, queueing its command) in a worker thread."""
     try:
-        return m.get(session_id)
+        return await off_the_loop(request, work)
+    except (UnknownSession, BadSetting, QueueFull, SessionLimit) as exc:
+        raise _refusal(session_id, exc) from None
+
+
+async def applied(session_id: str, future: Future[Any]) -> None:
+    """Wait for the tick that applies a command (it resolves the future once the snapshot
+    showing the change is published)."""
+    try:
+        await asyncio.wait_for(asyncio.wrap_future(future), APPLY_TIMEOUT_S)
+    except TimeoutError:
+        raise ApiError(
+            503,
+            [f"(request): the live loop did not apply it within {APPLY_TIMEOUT_S:g} s"],
+            {"Retry-After": "1"},
+        ) from None
+    except (UnknownSession, BadSetting) as exc:
+        raise _refusal(session_id, exc) from None
+
+
+def _info(m: SessionManager, session_id: str) -> SessionInfo:
+    try:
+        return m.read(session_id)
     except UnknownSession:
         raise _missing(session_id) from None
+
+
+def _read(m: SessionManager, session_id: str) -> SessionRead:
+    rec, v = _info(m, session_id)
+    s = rec.settings
+    return SessionRead(
+        id=v.id,
+        state=v.state,
+        error=v.error,
+        t=v.t,
+        settings=s.to_dict(),
+        kb=s.kb.provenance(),
+        uav_held=list(s.held) if s.held is not None else None,
+        metrics=m.metrics([v])[0],
+        log=RunLogInfo(
+            rows=len(v.log),
+            from_s=v.log.first_t(),
+            to_s=v.log.last_t(),
+            truncated=v.log.truncated(),
+            keeps_minutes=m.log_minutes,
+        ),
+        viewer_url=f"/viser/{v.id}/",
+        watch_url=f"/viser/{v.id}/watch/",
+        telemetry_url=f"/api/sessions/{v.id}/telemetry",
+        project_version=PROJECT_VERSION,
+    )
+
+
+async def _answer(m: SessionManager, session_id: str, future: Future[Any]) -> SessionRead:
+    await applied(session_id, future)
+    return _read(m, session_id)
 
 
 # --- knowledge bases ----------------------------------------------------------------------
@@ -195,31 +276,21 @@ def stored_kb(
 
 def draft_kb(raw: bytes) -> KnowledgeBase:
     """A draft document, parsed and validated as POST /api/kbs does it."""
-    doc = _document_from_body(raw, None, "body")
+    doc = document_from_body(raw, None, "body")
     return _compiled(doc, sha256=content_hash(doc.model_dump(mode="json")))
 
 
 def _problems(exc: ValidationError) -> list[str]:
-    """'field: reason' lines; a check across fields names its field in its message."""
-    lines = []
-    for err in exc.errors(include_url=False, include_input=False):
-        msg = str(err["msg"]).removeprefix("Value error, ")
-        loc = tuple(err["loc"])
-        lines.append(f"{error_location(loc)}: {msg}" if loc else msg)
-    return lines
+    return validation_problems(exc)
 
 
 def _options(data: dict[str, Any]) -> tuple[RunOptions, float, str | None, int | None]:
     try:
         body = SessionCreate.model_validate(data)
     except ValidationError as exc:
-        raise ApiError(422, _problems(exc)) from None
+        raise ApiError(422, validation_problems(exc)) from None
     opts = RunOptions.model_validate(body.model_dump(include=set(RunOptions.model_fields)))
     return opts, body.real_time_factor, body.kb_id, body.kb_version
-
-
-def _bad(exc: BadSetting) -> ApiError:
-    return ApiError(exc.status, exc.problems)
 
 
 # --- routes -------------------------------------------------------------------------------
@@ -240,18 +311,6 @@ def _body_schema(model: type[BaseModel], patch: bool = False) -> dict[str, Any]:
     return {"required": not patch, "content": {"application/json": {"schema": schema}}}
 
 
-async def _json_object(request: Request, optional: bool = False) -> dict[str, Any]:
-    """The body as a JSON object, parsed as the library parses its bodies; empty: {} when
-    optional."""
-    raw = await request.body()
-    if optional and not raw.strip():
-        return {}
-    data = _parse_json_body(raw, empty=(422, "(body): a JSON object is required"), merge=True)
-    if not isinstance(data, dict):
-        raise ApiError(422, ["(body): must be a JSON object"])
-    return data
-
-
 @router.post(
     "",
     status_code=201,
@@ -261,7 +320,8 @@ async def _json_object(request: Request, optional: bool = False) -> dict[str, An
         429: {
             "model": Problem,
             "description": "Too many sessions, or too many created from this address (Retry-After)",
-        }
+        },
+        503: {"model": Problem, "description": "The live loop is busy (Retry-After)"},
     },
     openapi_extra={"requestBody": {**_body_schema(SessionCreate), "required": False}},
 )
@@ -269,23 +329,20 @@ async def create_session(m: Manager, request: Request, response: Response) -> Se
     """Fields are `expertpid run`'s options, all optional with the CLI's defaults, plus
     kb_id / kb_version and real_time_factor (no body: all defaults). The answer names the
     viewer URL."""
-    data = await _json_object(request, optional=True)
-    data.setdefault("dt_s", m.dt_s)  # the server's control period unless one is asked for
-    opts, rtf, kb_id, kb_version = _options(data)
+    raw = await request.body()
     store = request.app.state.store
-    kb = await to_thread.run_sync(lambda: stored_kb(store, kb_id, kb_version))
-    try:
-        s = m.create(opts, rtf, kb)
-    except BadSetting as exc:
-        raise _bad(exc) from None
-    except SessionLimit as exc:
-        raise ApiError(
-            429,
-            [f"(request): {m.max_sessions} live sessions are running; try again later"],
-            {"Retry-After": str(exc.retry_after_s)},
-        ) from None
-    response.headers["Location"] = f"{request.scope.get('root_path', '')}/api/sessions/{s.id}"
-    return _read(m, s)
+
+    def work() -> tuple[str, Future[Any]]:
+        data = json_object(raw, optional=True)
+        data.setdefault("dt_s", m.dt_s)  # the server's control period unless one is asked for
+        opts, rtf, kb_id, kb_version = _options(data)
+        kb = stored_kb(store, kb_id, kb_version)
+        rec, future = m.create(opts, rtf, kb)
+        return rec.id, future
+
+    sid, future = await prepared(request, "", work)
+    response.headers["Location"] = f"{request.scope.get('root_path', '')}/api/sessions/{sid}"
+    return await _answer(m, sid, future)
 
 
 class SessionSummary(BaseModel):
@@ -301,6 +358,7 @@ class SessionSummary(BaseModel):
     last_activity: float = Field(description="wall clock of its last request, Unix seconds")
     idle_s: float = Field(description="seconds since then (watched sessions are never idle)")
     exercises: dict[str, Any] = Field(description="exercise id -> the goals met at its last check")
+    watch_url: str = Field(description="its 3D view, read-only")
 
 
 class SessionList(BaseModel):
@@ -317,24 +375,28 @@ async def list_sessions(m: Manager, request: Request) -> SessionList:
     """With an instructor token configured, it is needed here (students see their own
     sessions only, by id); without one the app is open and so is this list."""
     book = getattr(request.app.state, "exercise_results", None)
-    wall, now = time.time(), m.clock()
-    with m.lock:
-        items = [
-            SessionSummary(
-                id=s.id, state=s.state, t=m.pool.time_s(s.slot), scenario=s.options.scenario,
-                controller=s.options.controller, kb=s.kb.provenance(), metrics=m.metrics_of(s),
-                watchers=s.watchers, created_at=s.created_at,
-                last_activity=wall - (now - s.last_seen), idle_s=max(0.0, now - s.last_seen),
-                exercises=book.of(s.id) if book is not None else {},
-            )
-            for s in m.sessions.values()
-        ]  # fmt: skip
+    wall, now = time.time(), m.registry.clock()
+    snap = m.snapshot()
+    pairs = [(rec, snap.sessions[sid]) for sid, rec in list(m.sessions.items())
+             if sid in snap.sessions]  # fmt: skip
+    metrics = m.metrics([v for _, v in pairs])
+    items = [
+        SessionSummary(
+            id=v.id, state=v.state, t=v.t, scenario=rec.settings.options.scenario,
+            controller=rec.settings.options.controller, kb=rec.settings.kb.provenance(),
+            metrics=mx, watchers=rec.watchers, created_at=rec.created_at,
+            last_activity=wall - (now - rec.last_seen), idle_s=max(0.0, now - rec.last_seen),
+            exercises=book.of(v.id) if book is not None else {},
+            watch_url=f"/viser/{v.id}/watch/",
+        )
+        for (rec, v), mx in zip(pairs, metrics, strict=True)
+    ]  # fmt: skip
     return SessionList(items=items)
 
 
 @router.get("/{session_id}", summary="Settings, state and running metrics", responses=NOT_FOUND)
 async def get_session(session_id: str, m: Manager) -> SessionRead:
-    return _read(m, _session(m, session_id))
+    return _read(m, session_id)
 
 
 @router.patch(
@@ -343,53 +405,53 @@ async def get_session(session_id: str, m: Manager) -> SessionRead:
     responses=NOT_FOUND,
     openapi_extra={"requestBody": _body_schema(SessionCreate, patch=True)},
 )
-async def patch_session(
-    session_id: str,
-    m: Manager,
-    request: Request,
-) -> SessionRead:
+async def patch_session(session_id: str, m: Manager, request: Request) -> SessionRead:
     """Any fields of POST's body; the others stay. null sets an optional field back to its
     default. The robot's state carries on; a new start pose applies at the next reset."""
-    s = _session(m, session_id)
-    sent = await _json_object(request)
-    with m.lock:
-        current = m.settings_of(s)
-    merged = {k: v for k, v in {**current, **sent}.items() if v is not None}
-    opts, rtf, kb_id, kb_version = _options(merged)
-    kb = None
-    if "kb_id" in sent or "kb_version" in sent:
-        store = request.app.state.store
-        kb = await to_thread.run_sync(lambda: stored_kb(store, kb_id, kb_version))
-    try:
-        s = m.update(session_id, opts=opts, real_time_factor=rtf, kb=kb)
-    except UnknownSession:
-        raise _missing(session_id) from None
-    except BadSetting as exc:
-        raise _bad(exc) from None
-    return _read(m, s)
+    _info(m, session_id)
+    raw = await request.body()
+    store = request.app.state.store
+
+    def work() -> Future[Any]:
+        sent = json_object(raw)
+        kbs: dict[tuple[str | None, int | None], KnowledgeBase] = {}
+
+        def make(s: LiveSettings) -> LiveSettings:
+            merged = {k: v for k, v in {**s.to_dict(), **sent}.items() if v is not None}
+            opts, rtf, kb_id, kb_version = _options(merged)
+            kb = s.kb
+            if "kb_id" in sent or "kb_version" in sent:
+                if (kb_id, kb_version) not in kbs:  # looked up once, if prepared again
+                    kbs[kb_id, kb_version] = stored_kb(store, kb_id, kb_version)
+                kb = kbs[kb_id, kb_version]
+            return replace(s, options=opts, real_time_factor=rtf, kb=kb)
+
+        return m.change(session_id, make)
+
+    return await _answer(m, session_id, await prepared(request, session_id, work))
 
 
 @router.delete("/{session_id}", status_code=204, summary="End a session", responses=NOT_FOUND)
 async def delete_session(session_id: str, m: Manager) -> Response:
     try:
-        m.delete(session_id)
-    except UnknownSession:
-        raise _missing(session_id) from None
+        future = m.delete(session_id)
+    except (UnknownSession, QueueFull) as exc:
+        raise _refusal(session_id, exc) from None
+    await applied(session_id, future)
     return Response(status_code=204)
 
 
 def _action(name: str) -> Any:
-    async def act(session_id: str, m: Manager) -> SessionRead:
-        _session(m, session_id)
-        try:
-            s = getattr(m, name)(session_id)
-        except UnknownSession:
-            raise ApiError(
-                404, [f"session_id (path parameter): no session {session_id!r}"]
-            ) from None
-        except BadSetting as exc:
-            raise _bad(exc) from None
-        return _read(m, s)
+    async def act(session_id: str, m: Manager, request: Request) -> SessionRead:
+        _info(m, session_id)
+        if name == "reset":  # may build the case of a UAV let go: in a worker thread
+            future = await prepared(request, session_id, lambda: m.reset(session_id))
+        else:
+            try:
+                future = getattr(m, name)(session_id)
+            except (UnknownSession, QueueFull) as exc:
+                raise _refusal(session_id, exc) from None
+        return await _answer(m, session_id, future)
 
     act.__name__ = f"{name}_session"
     return act
@@ -431,29 +493,30 @@ KB_BODY: dict[str, Any] = {
 async def put_session_kb(session_id: str, m: Manager, request: Request) -> SessionRead:
     """The body is a knowledge-base document (a draft, validated as the library validates
     it) or `{"kb_id": ..., "version": ...}` for a stored one (version: default newest)."""
-    _session(m, session_id)
+    _info(m, session_id)
     raw = await request.body()
-    data = _parse_json_body(raw, empty=(422, "(body): a JSON document is required"))
-    if not isinstance(data, dict):
-        raise ApiError(422, ["(body): must be a JSON object"])
-    if "kb_id" in data:
+    store = request.app.state.store
+
+    def work() -> Future[Any]:
+        data = parse_json_body(raw, empty=(422, "(body): a JSON document is required"))
+        if not isinstance(data, dict):
+            raise ApiError(422, ["(body): must be a JSON object"])
+        if "kb_id" in data:
+            try:
+                ref = KnowledgeBaseRef.model_validate(data)
+            except ValidationError as exc:
+                raise ApiError(422, validation_problems(exc)) from None
+            kb = stored_kb(store, ref.kb_id, ref.version)
+        else:
+            kb = draft_kb(raw)
         try:
-            ref = KnowledgeBaseRef.model_validate(data)
-        except ValidationError as exc:
-            raise ApiError(422, _problems(exc)) from None
-        store = request.app.state.store
-        kb = await to_thread.run_sync(lambda: stored_kb(store, ref.kb_id, ref.version))
-    else:
-        kb = await off_the_loop(request, lambda: draft_kb(raw))
-    try:
-        s = m.update(session_id, kb=kb)
-    except UnknownSession:
-        raise _missing(session_id) from None
-    except BadSetting as exc:
-        raise ApiError(
-            422, [f"(body): with the session's settings, {p}" for p in exc.problems]
-        ) from None
-    return _read(m, s)
+            return m.change(session_id, lambda s: replace(s, kb=kb))
+        except BadSetting as exc:
+            raise ApiError(
+                422, [f"(body): with the session's settings, {p}" for p in exc.problems]
+            ) from None
+
+    return await _answer(m, session_id, await prepared(request, session_id, work))
 
 
 @router.put(
@@ -475,120 +538,148 @@ async def put_session_scenario(
         str, Query(pattern=r"^[A-Za-z0-9_.-]{1,64}\.csv$", description="the file's name")
     ] = "upload.csv",
 ) -> SessionRead:
-    """The body is the CSV as `expertpid run --scenario FILE.csv` reads it (t,x,y[,z])."""
-    _session(m, session_id)
+    """The body is the CSV as `expertpid run --scenario FILE.csv` reads it (t,x,y[,z]); it
+    is capped by EXPERTPID_MAX_BODY_BYTES, like one through the 3D view."""
+    _info(m, session_id)
     raw = await request.body()
-    try:
-        text = raw.decode("utf-8-sig")
-    except UnicodeDecodeError:
-        raise ApiError(422, [f"{name}: not a CSV file (not UTF-8 text)"]) from None
-    try:
-        target = await to_thread.run_sync(lambda: parse_trajectory_csv(text, name))
-    except ScenarioError as exc:
-        raise ApiError(422, [str(exc)]) from None
-    try:
-        s = m.set_scenario_csv(session_id, target)
-    except UnknownSession:
-        raise _missing(session_id) from None
-    except BadSetting as exc:
-        raise _bad(exc) from None
-    return _read(m, s)
+
+    def work() -> Future[Any]:
+        try:
+            text = raw.decode("utf-8-sig")
+        except UnicodeDecodeError:
+            raise ApiError(422, [f"{name}: not a CSV file (not UTF-8 text)"]) from None
+        try:
+            target = parse_trajectory_csv(text, name)
+        except ScenarioError as exc:
+            raise ApiError(422, [str(exc)]) from None
+        return m.set_scenario_csv(session_id, target)
+
+    return await _answer(m, session_id, await prepared(request, session_id, work))
 
 
-@router.put("/{session_id}/uav", summary="Hold the UAV by hand at a point", responses=NOT_FOUND)
-async def hold_uav(session_id: str, m: Manager, at: Annotated[UavPosition, Body()]) -> SessionRead:
+@router.put(
+    "/{session_id}/uav",
+    summary="Hold the UAV by hand at a point",
+    responses={**NOT_FOUND, **BODY_RESPONSES},
+    openapi_extra={"requestBody": _body_schema(UavPosition)},
+)
+async def hold_uav(session_id: str, m: Manager, request: Request) -> SessionRead:
     """From the next step the UAV is at (x, y) [m] and stays there; send again to move it
     (a drag). DELETE lets it go back to its scenario."""
-    _session(m, session_id)
-    try:
-        s = m.hold_uav(session_id, at.x, at.y)
-    except UnknownSession:
-        raise _missing(session_id) from None
-    return _read(m, s)
+    _info(m, session_id)
+    raw = await request.body()
+
+    def work() -> Future[Any]:
+        try:
+            at = UavPosition.model_validate(json_object(raw))
+        except ValidationError as exc:
+            raise ApiError(422, validation_problems(exc)) from None
+        return m.hold_uav(session_id, at.x, at.y)
+
+    return await _answer(m, session_id, await prepared(request, session_id, work))
 
 
 @router.delete("/{session_id}/uav", summary="Let go of the UAV", responses=NOT_FOUND)
-async def release_uav(session_id: str, m: Manager) -> SessionRead:
-    _session(m, session_id)
-    try:
-        s = m.release_uav(session_id)
-    except UnknownSession:
-        raise _missing(session_id) from None
-    return _read(m, s)
+async def release_uav(session_id: str, m: Manager, request: Request) -> SessionRead:
+    _info(m, session_id)
+    future = await prepared(request, session_id, lambda: m.release_uav(session_id))
+    return await _answer(m, session_id, future)
 
 
-def _provenance(m: SessionManager, s: Session) -> dict[str, dict[str, str]]:
-    settings = m.settings_of(s)
-    kb = s.kb.provenance()
+def _provenance(m: SessionManager, info: SessionInfo) -> dict[str, dict[str, str]]:
+    rec, v = info
+    settings = rec.settings.to_dict()
+    kb = rec.settings.kb.provenance()
     return {
         "provenance": {
             "project_version": PROJECT_VERSION,
-            "session": s.id,
+            "session": v.id,
             "kb_id": str(kb["kb_id"]),
             "kb_version": str(kb["version"]),
             "kb_sha256": str(kb["sha256"]),
             "kb_name": str(kb["name"]),
-            "seed": str(s.options.seed),
-            "scenario": s.options.scenario,
+            "seed": str(rec.settings.options.seed),
+            "scenario": rec.settings.options.scenario,
             "control_period_s": repr(m.dt_s),
         },
         "settings": {k: repr(v) if not isinstance(v, str) else v for k, v in settings.items()},
         "log": {
             "keeps_minutes": repr(m.log_minutes),
-            "truncated": str(s.log.truncated()).lower(),
-            "rows": str(len(s.log)),
+            "truncated": str(v.log.truncated()).lower(),
+            "rows": str(len(v.log)),
         },
     }
 
 
-def _log_headers(m: SessionManager, s: Session, rows: Any, ext: str) -> dict[str, str]:
+def _log_headers(m: SessionManager, info: SessionInfo, ext: str) -> dict[str, str]:
+    log = info.view.log
+    first = log.first_t()
     return {
-        "Content-Disposition": f'attachment; filename="session-{s.id}.{ext}"',
+        "Content-Disposition": f'attachment; filename="session-{info.view.id}.{ext}"',
         "X-Log-Keeps-Minutes": f"{m.log_minutes:g}",
-        "X-Log-Truncated": str(s.log.truncated()).lower(),
-        "X-Log-From-S": f"{rows[0, L.R_T]:.10g}" if len(rows) else "",
+        "X-Log-Truncated": str(log.truncated()).lower(),
+        "X-Log-From-S": f"{first:.10g}" if first is not None else "",
+        "X-Log-Rows": str(len(log)),
     }
+
+
+def _downloads(request: Request) -> Downloads:
+    downloads: Downloads = request.app.state.downloads
+    try:
+        downloads.admit()
+    except Busy as exc:
+        raise ApiError(503, [f"(request): {exc}; try again"], {"Retry-After": "2"}) from None
+    return downloads
+
+
+LOG_RESPONSES: dict[int | str, dict[str, Any]] = {
+    **NOT_FOUND,
+    503: {"model": Problem, "description": "Many downloads are under way (Retry-After)"},
+}
 
 
 @router.get(
     "/{session_id}/log.csv",
     summary="The run log since the last reset, in the CLI's trace columns",
-    responses={**NOT_FOUND, 200: {"content": {"text/csv": {}}}},
+    responses={**LOG_RESPONSES, 200: {"content": {"text/csv": {}}}},
     response_class=Response,
 )
-async def log_csv(session_id: str, m: Manager) -> Response:
-    s = _session(m, session_id)
-    with m.lock:
-        rows, names = s.log.rows(), list(s.log.names)
-    text = await to_thread.run_sync(lambda: write_csv(rows, names))
-    return Response(text, media_type="text/csv", headers=_log_headers(m, s, rows, "csv"))
+async def log_csv(session_id: str, m: Manager, request: Request) -> Response:
+    info = _info(m, session_id)
+    downloads = _downloads(request)
+    log = info.view.log
+    return StreamingResponse(
+        downloads.stream(csv_pieces(log.blocks(), log.names)),
+        media_type="text/csv",
+        headers=_log_headers(m, info, "csv"),
+    )
 
 
 @router.get(
     "/{session_id}/log.mcap",
     summary="The run log as an MCAP file (JSON channels, provenance in its metadata)",
-    responses={**NOT_FOUND, 200: {"content": {"application/octet-stream": {}}}},
+    responses={**LOG_RESPONSES, 200: {"content": {"application/octet-stream": {}}}},
     response_class=Response,
 )
-async def log_mcap(session_id: str, m: Manager) -> Response:
-    s = _session(m, session_id)
-    with m.lock:
-        rows, names = s.log.rows(), list(s.log.names)
-        meta = _provenance(m, s)
-    data = await to_thread.run_sync(lambda: write_mcap(rows, names, meta))
-    return Response(
-        data, media_type="application/octet-stream", headers=_log_headers(m, s, rows, "mcap")
+async def log_mcap(session_id: str, m: Manager, request: Request) -> Response:
+    info = _info(m, session_id)
+    downloads = _downloads(request)
+    log = info.view.log
+    return StreamingResponse(
+        downloads.stream(mcap_pieces(log.blocks(), log.names, _provenance(m, info))),
+        media_type="application/octet-stream",
+        headers=_log_headers(m, info, "mcap"),
     )
 
 
 @router.websocket("/{session_id}/telemetry")
 async def telemetry(ws: WebSocket, session_id: str) -> None:
-    """JSON text frames at the telemetry rate, and events, until the client leaves."""
+    """JSON text frames at the telemetry rate, and events, until the client leaves or the
+    server ends it (see docs/live.md, "Telemetry": pings keep it alive)."""
     m: SessionManager = ws.app.state.live
     hub: TelemetryHub = ws.app.state.hub
     settings = ws.app.state.settings
     try:
-        m.get(session_id)
         first = m.frame(session_id)
     except UnknownSession:
         await ws.send_denial_response(
@@ -609,14 +700,29 @@ async def live_stats(
     request: Request,
     window_s: Annotated[float | None, Query(gt=0, le=3600, description="last seconds")] = None,
 ) -> LiveStats:
+    """Counts are totals since the server started; with window_s, `window` has the same
+    counts over the last window_s seconds (and the percentiles are over it)."""
     m: SessionManager = request.app.state.live
+    hub: TelemetryHub = request.app.state.hub
+    downloads: Downloads = request.app.state.downloads
     st = request.app.state.loop.stats(window_s)
-    with m.lock:
-        sessions = len(m.sessions)
-        running = sum(1 for s in m.sessions.values() if s.state == "running")
+    snap = m.snapshot()
+    window = None
+    if window_s is not None:
+        window = Window(seconds=window_s, ticks=st.window_ticks, late=st.window_late,
+                        missed=st.window_missed, errors=st.window_errors,
+                        telemetry=hub.stats(window_s))  # fmt: skip
     return LiveStats(
-        period_s=st.period_s, sessions=sessions, running=running, ticks=st.ticks,
+        period_s=st.period_s, sessions=len(snap.sessions),
+        running=sum(1 for v in snap.sessions.values() if v.state == "running"), ticks=st.ticks,
         late=st.late, missed=st.missed, errors=st.errors, window_ticks=st.window_ticks,
-        lateness_ms=st.lateness_ms, duration_ms=st.duration_ms,
-        telemetry=request.app.state.hub.stats(), session_errors=m.session_errors,
+        lateness_ms=st.lateness_ms, duration_ms=st.duration_ms, telemetry=hub.stats(),
+        window=window, session_errors=m.world.session_errors,
+        commands={"applied": m.world.commands_applied, "failed": m.world.commands_failed,
+                  "waiting": len(m.queue), "refused": m.queue.refused},
+        publisher={"frames_built": m.publisher.frames_built,
+                   "events_dropped": m.publisher.events_dropped,
+                   "view_commands_dropped": m.view_commands_dropped},
+        downloads={"active": downloads.active, "served": downloads.served,
+                   "refused": downloads.refused},
     )  # fmt: skip

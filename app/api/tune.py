@@ -15,10 +15,10 @@ from typing import Annotated, Any, Literal
 from anyio import to_thread
 from fastapi import APIRouter, Request, Response, WebSocket, WebSocketDisconnect
 from fastapi.responses import FileResponse, PlainTextResponse
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from app.access import require_instructor
-from app.api.deps import Store, quote_etag
+from app.api.deps import Store, json_object, off_the_loop, quote_etag, validation_problems
 from app.errors import BODY_RESPONSES, COMMON_RESPONSES, ApiError, Problem
 from app.tune.jobs import Busy, Job, TuneJobs
 from app.tune.objective import Weights
@@ -136,9 +136,28 @@ def _summary(result: TuneResult, doc: Any, stored: Any) -> dict[str, Any]:
     }
 
 
-@router.post("", status_code=202, summary="start a tuning job", responses=START_RESPONSES)
-async def start_tune(body: TuneRequest, request: Request, response: Response,
-                     store: Store) -> dict[str, Any]:  # fmt: skip
+@router.post(
+    "",
+    status_code=202,
+    summary="start a tuning job",
+    responses=START_RESPONSES,
+    openapi_extra={
+        "requestBody": {
+            "required": True,
+            "content": {"application/json": {"schema": TuneRequest.model_json_schema()}},
+        }
+    },
+)
+async def start_tune(request: Request, response: Response, store: Store) -> dict[str, Any]:
+    raw = await request.body()
+
+    def parse() -> TuneRequest:  # in a worker thread, like every body
+        try:
+            return TuneRequest.model_validate(json_object(raw))
+        except ValidationError as exc:
+            raise ApiError(422, validation_problems(exc)) from None
+
+    body = await off_the_loop(request, parse)
     settings = request.app.state.settings
     if body.store:  # a write to the shared library: the instructor's, when a token is set
         require_instructor(request)

@@ -5,6 +5,7 @@ measured (its lateness); when a tick ends after the next deadline has passed, th
 missed are counted and skipped, never made up by a burst of ticks. The clock and the sleep are
 injectable, so tests run the loop on a fake clock. The tick itself runs in this thread: the
 kernel releases the GIL, so the event loop's thread stays free for HTTP and websockets.
+`stats(window_s)` gives the counts since the start and over the last window_s seconds.
 """
 
 from __future__ import annotations
@@ -37,6 +38,9 @@ class TickStats:
     window_ticks: int
     lateness_ms: dict[str, float]
     duration_ms: dict[str, float]
+    window_late: int = 0  # the same three counts over the window
+    window_missed: int = 0
+    window_errors: int = 0
 
 
 def _percentiles(values: np.ndarray) -> dict[str, float]:
@@ -55,7 +59,7 @@ class TickLoop:
     def __init__(
         self,
         period_s: float,
-        tick: Callable[[int], None],
+        tick: Callable[[int], object],
         clock: Callable[[], float] = time.monotonic,
         sleep: Callable[[float], None] = time.sleep,
     ) -> None:
@@ -74,6 +78,8 @@ class TickLoop:
         self._at = np.zeros(HISTORY_TICKS)  # clock time of each tick's deadline [s]
         self._lateness = np.zeros(HISTORY_TICKS)
         self._duration = np.zeros(HISTORY_TICKS)
+        self._skipped = np.zeros(HISTORY_TICKS, dtype=np.int64)  # deadlines skipped after it
+        self._failed = np.zeros(HISTORY_TICKS, dtype=np.bool_)
 
     # --- running ----------------------------------------------------------------------
 
@@ -106,9 +112,11 @@ class TickLoop:
             if now < deadline:
                 self._sleep(deadline - now)
                 now = self._clock()
+            failed = False
             try:
                 self._tick(k)
             except Exception:
+                failed = True
                 self.errors += 1
                 log.exception("live tick %d failed", k)
             end = self._clock()
@@ -116,6 +124,8 @@ class TickLoop:
             self._at[i] = deadline
             self._lateness[i] = lateness = max(0.0, now - deadline)
             self._duration[i] = end - now
+            self._failed[i] = failed
+            self._skipped[i] = 0
             if lateness > 0.25 * period:
                 self.late += 1
             self.ticks += 1
@@ -125,6 +135,7 @@ class TickLoop:
             if end > due:  # deadline k passed during this tick: skip to the next future one
                 skip = math.floor((end - start) / period) + 1 - k
                 self.missed += skip
+                self._skipped[i] = skip
                 k += skip
 
     # --- figures ------------------------------------------------------------------------
@@ -133,9 +144,10 @@ class TickLoop:
         """Figures of the ticks of the last window_s seconds (all kept ticks if None)."""
         n = min(self.ticks, HISTORY_TICKS)
         at, late, dur = self._at[:n].copy(), self._lateness[:n].copy(), self._duration[:n].copy()
+        skipped, failed = self._skipped[:n].copy(), self._failed[:n].copy()
         if window_s is not None and n:
             keep = at >= at.max() - window_s
-            late, dur = late[keep], dur[keep]
+            late, dur, skipped, failed = late[keep], dur[keep], skipped[keep], failed[keep]
         return TickStats(
             period_s=self.period_s,
             ticks=self.ticks,
@@ -145,4 +157,7 @@ class TickLoop:
             window_ticks=len(late),
             lateness_ms=_percentiles(late),
             duration_ms=_percentiles(dur),
+            window_late=int(np.count_nonzero(late > 0.25 * self.period_s)),
+            window_missed=int(skipped.sum()),
+            window_errors=int(failed.sum()),
         )

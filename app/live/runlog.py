@@ -1,14 +1,19 @@
 """A session's run log: the records since the last reset, bounded to the last N rows, and its
 two file forms: CSV in the CLI's trace columns (`expertpid run --trace`) and MCAP (JSON
-channels with JSON schemas, the provenance in the file's metadata) for Foxglove."""
+channels with JSON schemas, the provenance in the file's metadata) for Foxglove.
+
+The tick appends to a `RunLog`; readers get a `LogView` of it (`RunLog.view()`, O(chunks)):
+rows already written are never written again (a chunk is filled once, and a reset starts new
+chunks), so a view shares the chunks without a copy and stays valid while the tick runs on.
+The files are written in pieces (`csv_pieces`, `mcap_pieces`), to be streamed out."""
 
 from __future__ import annotations
 
 import csv
 import io
 import json
-from collections.abc import Sequence
-from typing import Any
+from collections.abc import Iterable, Iterator, Sequence
+from typing import Any, NamedTuple
 
 import msgspec
 import numpy as np
@@ -87,22 +92,85 @@ class RunLog:
     def truncated(self) -> bool:
         return self.dropped > 0 or self._total > self.max_rows
 
+    def view(self) -> LogView:
+        """What the log holds now, as an immutable view (no rows copied)."""
+        return LogView(tuple(self._chunks), self._total, self.max_rows, tuple(self.names),
+                       self.dropped)  # fmt: skip
+
+
+class LogView(NamedTuple):
+    """A run log as it stood at one tick: its chunks (shared, never written again below
+    `total`), the rows they hold and the rule names in force."""
+
+    chunks: tuple[np.ndarray, ...]
+    total: int  # rows held in the chunks
+    max_rows: int
+    names: tuple[tuple[str, ...], ...]
+    dropped: int
+
+    def __len__(self) -> int:
+        return min(self.total, self.max_rows)
+
+    def truncated(self) -> bool:
+        return self.dropped > 0 or self.total > self.max_rows
+
+    def _skip(self) -> int:
+        return max(0, self.total - self.max_rows)  # rows of the first chunk not kept
+
+    def first_t(self) -> float | None:
+        """Simulation time of the first row kept."""
+        if not len(self):
+            return None
+        skip = self._skip()
+        return float(self.chunks[skip // CHUNK_ROWS][skip % CHUNK_ROWS, L.R_T])
+
+    def last_t(self) -> float | None:
+        if not len(self):
+            return None
+        last = self.total - 1
+        return float(self.chunks[last // CHUNK_ROWS][last % CHUNK_ROWS, L.R_T])
+
+    def blocks(self, rows: int = CHUNK_ROWS) -> Iterator[np.ndarray]:
+        """The rows kept, oldest first, in blocks of at most `rows` (copies)."""
+        skip, end = self._skip(), self.total
+        i = skip
+        while i < end:
+            c, r = divmod(i, CHUNK_ROWS)
+            take = min(rows, CHUNK_ROWS - r, end - i)
+            yield self.chunks[c][r : r + take].copy()
+            i += take
+
+    def rows(self) -> np.ndarray:
+        """A copy of the rows kept, oldest first: [n, N_LOG]."""
+        blocks = list(self.blocks())
+        return np.concatenate(blocks) if blocks else np.empty((0, N_LOG))
+
 
 def _name(names: Sequence[tuple[str, ...]], row: np.ndarray) -> str:
     return names[int(row[X_NAMES])][int(row[L.R_RULE])]
 
 
-def write_csv(rows: np.ndarray, names: Sequence[tuple[str, ...]]) -> str:
-    """The CLI's trace CSV: header REC_FIELDS + rule_name, numbers as `expertpid run` writes."""
+def csv_pieces(blocks: Iterable[np.ndarray], names: Sequence[tuple[str, ...]]) -> Iterator[bytes]:
+    """The CLI's trace CSV of the rows in `blocks` (oldest first), one piece per block:
+    header REC_FIELDS + rule_name, numbers as `expertpid run` writes them."""
     out = io.StringIO(newline="")
     w = csv.writer(out)
     w.writerow([*L.REC_FIELDS, "rule_name"])
-    if len(rows):
+    for rows in blocks:
         idx = rows[:, X_NAMES].astype(np.int64)
         cuts = np.flatnonzero(idx[1:] != idx[:-1]) + 1
         for seg in np.split(rows, cuts):
             write_rows(w, seg[:, : L.N_REC], names[int(seg[0, X_NAMES])])
-    return out.getvalue()
+        yield out.getvalue().encode()
+        out.seek(0)
+        out.truncate()
+    if out.tell():
+        yield out.getvalue().encode()
+
+
+def write_csv(rows: np.ndarray, names: Sequence[tuple[str, ...]]) -> str:
+    """The CLI's trace CSV of these rows, whole (csv_pieces)."""
+    return b"".join(csv_pieces([rows] if len(rows) else [], names)).decode()
 
 
 def _obj(*props: str) -> dict[str, Any]:
@@ -165,13 +233,39 @@ CHANNELS: dict[str, tuple[str, dict[str, Any]]] = {
 }
 
 
-def write_mcap(
-    rows: np.ndarray, names: Sequence[tuple[str, ...]], metadata: dict[str, dict[str, str]]
-) -> bytes:
-    """The rows as an MCAP file: one message per row on each channel (log time = simulation
-    time), a message on /rule_switches at each switch; metadata records by name."""
-    buf = io.BytesIO()
-    w = Writer(buf)
+class _Sink:
+    """Where the MCAP writer writes: pieces handed out as they come (the writer only writes,
+    tells and flushes)."""
+
+    def __init__(self) -> None:
+        self.pieces: list[bytes] = []
+        self.position = 0
+
+    def write(self, data: bytes) -> int:
+        self.pieces.append(bytes(data))
+        self.position += len(data)
+        return len(data)
+
+    def tell(self) -> int:
+        return self.position
+
+    def flush(self) -> None:
+        pass
+
+    def take(self) -> bytes:
+        out, self.pieces = b"".join(self.pieces), []
+        return out
+
+
+def mcap_pieces(
+    blocks: Iterable[np.ndarray],
+    names: Sequence[tuple[str, ...]],
+    metadata: dict[str, dict[str, str]],
+) -> Iterator[bytes]:
+    """The rows as an MCAP file, in pieces: one message per row on each channel (log time =
+    simulation time), a message on /rule_switches at each switch; metadata records by name."""
+    sink = _Sink()
+    w = Writer(sink)  # type: ignore[arg-type]  # a stream is anything that writes and tells
     w.start(profile="", library="expertpid-lab")
     ids = {}
     for topic, (schema_name, schema) in CHANNELS.items():
@@ -181,49 +275,69 @@ def write_mcap(
         ids[topic] = w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
     encode = msgspec.json.Encoder().encode
     prev: np.ndarray | None = None
-    for row in rows:
-        t = float(row[L.R_T])
-        ns = round(t * 1e9)
-        r = row.tolist()
-        rule = {"index": int(r[L.R_RULE]), "name": _name(names, row)}
-        g = L.R_GAIN0
-        c = L.R_CUBIC0
-        messages = {
-            "/ugv/pose": {"t": t, "x": r[L.R_X], "y": r[L.R_Y], "yaw": r[L.R_YAW]},
-            "/uav/pose": {
-                "t": t, "x": r[L.R_TX] - r[X_OFF_X], "y": r[L.R_TY] - r[X_OFF_Y],
-                "z": r[X_UAV_Z],
-            },
-            "/errors": {
-                "t": t, "e_l": r[L.R_EL], "e_a": r[L.R_EA], "cross_track": r[L.R_CROSS],
-                "along_track": r[L.R_ALONG], "reference": {"x": r[L.R_TX], "y": r[L.R_TY]},
-            },
-            "/gains": {
-                "t": t, "rule": rule, "kp_a": r[g], "ki_a": r[g + 1], "kd_a": r[g + 2],
-                "kp_l": r[g + 3], "ki_l": r[g + 4], "kd_l": r[g + 5],
-                "smooth_weight": r[L.R_SHARE],
-                "cubic": {"linear": r[c : c + 4], "angular": r[c + 4 : c + 8]},
-            },
-            "/commands": {
-                "t": t, "u_linear": r[L.R_UL], "u_angular": r[L.R_UA],
-                "u_linear_raw": r[L.R_UL_RAW], "u_angular_raw": r[L.R_UA_RAW],
-                "v": r[L.R_V], "omega": r[L.R_OMEGA],
-            },
-        }  # fmt: skip
-        if prev is not None and prev[L.R_RULE] != row[L.R_RULE]:
-            messages["/rule_switches"] = {
-                "t": t,
-                "from": {"index": int(prev[L.R_RULE]), "name": _name(names, prev)},
-                "to": rule,
-                "jump": {
-                    "linear": abs(r[L.R_UL] - float(prev[L.R_UL])),
-                    "angular": abs(r[L.R_UA] - float(prev[L.R_UA])),
-                },
-            }
-        for topic, msg in messages.items():
-            w.add_message(ids[topic], log_time=ns, publish_time=ns, data=encode(msg))
-        prev = row
+    for rows in blocks:
+        for row in rows:
+            _add_row(w, ids, encode, names, row, prev)
+            prev = row
+        if sink.position:
+            yield sink.take()
     for name, data in metadata.items():
         w.add_metadata(name, data)
     w.finish()
-    return buf.getvalue()
+    yield sink.take()
+
+
+def _add_row(
+    w: Writer,
+    ids: dict[str, int],
+    encode: Any,
+    names: Sequence[tuple[str, ...]],
+    row: np.ndarray,
+    prev: np.ndarray | None,
+) -> None:
+    t = float(row[L.R_T])
+    ns = round(t * 1e9)
+    r = row.tolist()
+    rule = {"index": int(r[L.R_RULE]), "name": _name(names, row)}
+    g = L.R_GAIN0
+    c = L.R_CUBIC0
+    messages = {
+        "/ugv/pose": {"t": t, "x": r[L.R_X], "y": r[L.R_Y], "yaw": r[L.R_YAW]},
+        "/uav/pose": {
+            "t": t, "x": r[L.R_TX] - r[X_OFF_X], "y": r[L.R_TY] - r[X_OFF_Y], "z": r[X_UAV_Z],
+        },
+        "/errors": {
+            "t": t, "e_l": r[L.R_EL], "e_a": r[L.R_EA], "cross_track": r[L.R_CROSS],
+            "along_track": r[L.R_ALONG], "reference": {"x": r[L.R_TX], "y": r[L.R_TY]},
+        },
+        "/gains": {
+            "t": t, "rule": rule, "kp_a": r[g], "ki_a": r[g + 1], "kd_a": r[g + 2],
+            "kp_l": r[g + 3], "ki_l": r[g + 4], "kd_l": r[g + 5],
+            "smooth_weight": r[L.R_SHARE],
+            "cubic": {"linear": r[c : c + 4], "angular": r[c + 4 : c + 8]},
+        },
+        "/commands": {
+            "t": t, "u_linear": r[L.R_UL], "u_angular": r[L.R_UA],
+            "u_linear_raw": r[L.R_UL_RAW], "u_angular_raw": r[L.R_UA_RAW],
+            "v": r[L.R_V], "omega": r[L.R_OMEGA],
+        },
+    }  # fmt: skip
+    if prev is not None and prev[L.R_RULE] != row[L.R_RULE]:
+        messages["/rule_switches"] = {
+            "t": t,
+            "from": {"index": int(prev[L.R_RULE]), "name": _name(names, prev)},
+            "to": rule,
+            "jump": {
+                "linear": abs(r[L.R_UL] - float(prev[L.R_UL])),
+                "angular": abs(r[L.R_UA] - float(prev[L.R_UA])),
+            },
+        }
+    for topic, msg in messages.items():
+        w.add_message(ids[topic], log_time=ns, publish_time=ns, data=encode(msg))
+
+
+def write_mcap(
+    rows: np.ndarray, names: Sequence[tuple[str, ...]], metadata: dict[str, dict[str, str]]
+) -> bytes:
+    """The rows as an MCAP file, whole (mcap_pieces)."""
+    return b"".join(mcap_pieces([rows] if len(rows) else [], names, metadata))

@@ -1,11 +1,16 @@
 """Telemetry fan-out, on the event loop: each websocket client has a small queue of frames
 (the newest few; older ones are dropped: that is the decimation of a slow client) and one of
-events; a client that takes nothing for `stall_s` is disconnected. The loop's thread only
-hands over each tick's texts (`publish`), so no client can slow it or another client."""
+events; a client that takes nothing for `stall_s` is disconnected. The publisher's thread
+only hands over its texts (`publish`), so no client can slow it, the tick or another client.
+
+A socket lives until its client leaves, its session ends, it takes nothing for `stall_s`,
+or it stops answering pings (uvicorn's ws_ping_interval / ws_ping_timeout, set by
+`expertpid serve`); no other timer ends it."""
 
 from __future__ import annotations
 
 import asyncio
+import bisect
 import contextlib
 import logging
 import time
@@ -14,13 +19,15 @@ from collections.abc import Callable
 
 from starlette.websockets import WebSocket, WebSocketDisconnect
 
-from app.live.sessions import Outgoing
+from app.live.publisher import Outgoing
 
 log = logging.getLogger("expertpid.live")
 
 FRAME_QUEUE = 2
 EVENT_QUEUE = 256
 CLOSE_TIMEOUT_S = 1.0
+HISTORY_S = 3600
+"""Seconds of once-a-second samples kept for windowed figures."""
 
 
 class Client:
@@ -71,12 +78,15 @@ class TelemetryHub:
         self.sent = 0
         self.dropped_frames = 0
         self.dropped_clients = 0
+        self._history: deque[tuple[float, dict[str, int]]] = deque(maxlen=HISTORY_S)
 
     def publish(self, outgoing: Outgoing) -> None:
         self.loop.call_soon_threadsafe(self._dispatch, outgoing)
 
     def _dispatch(self, outgoing: Outgoing) -> None:
         now = self.clock()
+        if not self._history or now - self._history[-1][0] >= 1.0:
+            self._history.append((now, self._totals()))  # for windowed figures
         for sid, text in outgoing:
             clients = self.clients.get(sid)
             if not clients:
@@ -151,7 +161,7 @@ class TelemetryHub:
                 if msg["type"] == "websocket.disconnect":
                     return
 
-    def stats(self) -> dict[str, int]:
+    def _totals(self) -> dict[str, int]:
         live = [c for cs in self.clients.values() for c in cs]
         return {
             "clients": len(live),
@@ -159,3 +169,14 @@ class TelemetryHub:
             "frames_dropped": self.dropped_frames + sum(c.dropped for c in live),
             "clients_dropped": self.dropped_clients,
         }
+
+    def stats(self, window_s: float | None = None) -> dict[str, int]:
+        """Totals since the start (clients: open now); with window_s, the counts over about
+        the last window_s seconds (from samples taken once a second)."""
+        now = self._totals()
+        if window_s is None:
+            return now
+        times = [t for t, _ in self._history]
+        i = bisect.bisect_left(times, self.clock() - window_s)
+        base = self._history[i][1] if i < len(self._history) else now
+        return {k: v if k == "clients" else v - base.get(k, 0) for k, v in now.items()}
