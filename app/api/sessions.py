@@ -143,7 +143,10 @@ class LiveStats(BaseModel):
     window: Window | None = Field(description="the counts over the window (with window_s)")
     session_errors: int
     commands: dict[str, int] = Field(description="applied, failed, waiting, refused (totals)")
-    publisher: dict[str, int] = Field(description="frames built, events dropped (totals)")
+    publisher: dict[str, int] = Field(
+        description="frames built, events dropped; the open 3D views' frames offered, drawn "
+        "and dropped (replaced before they were drawn)"
+    )
     downloads: dict[str, int] = Field(description="run-log downloads: active, served, refused")
 
 
@@ -722,7 +725,7 @@ async def live_stats(
                   "waiting": len(m.queue), "refused": m.queue.refused},
         publisher={"frames_built": m.publisher.frames_built,
                    "events_dropped": m.publisher.events_dropped,
-                   "view_commands_dropped": m.view_commands_dropped},
+                   "view_commands_dropped": m.view_commands_dropped, **m.view_counts()},
         downloads={"active": downloads.active, "served": downloads.served,
                    "refused": downloads.refused},
     )  # fmt: skip

@@ -163,6 +163,14 @@ class SessionManager:
     def metrics(self, views: list[SessionView]) -> list[dict[str, Any]]:
         return metrics_dicts([v.robot for v in views], self.dt_s)
 
+    def view_counts(self) -> dict[str, int]:
+        """Frames offered to, drawn by and dropped by the open 3D views (totals)."""
+        feeders = [r.view for r in list(self.registry.records.values()) if r.view is not None]
+        return {"views": len(feeders),
+                "view_frames_offered": sum(f.offered for f in feeders),
+                "view_frames_drawn": sum(f.drawn for f in feeders),
+                "view_frames_dropped": sum(f.dropped for f in feeders)}  # fmt: skip
+
     def _watchers(self, sid: str) -> int:
         rec = self.registry.records.get(sid)
         return rec.watchers if rec is not None else 0

@@ -1,12 +1,12 @@
 """The sessions' 3D views, started, fed and stopped off the tick and off the event loop.
 
 Each view (`app.live.view.SceneView`, a viser server of its own) is fed by a `ViewFeeder`:
-a thread of its own that draws the newest frame the publisher offered, at most once per
-period. A frame offered while the previous one is not drawn yet replaces it (a view that
-falls behind drops frames, it never queues them), so a slow view, or one whose drawing
-blocks, delays only its own thread. `Views` starts a session's view when it is first asked
-for (in the caller's worker thread, a few at a time: starting a viser server takes a moment)
-and stops it when the session ends, on a thread of its own.
+a thread of its own that draws the newest frame the publisher offered (drawings start at
+least 0.9 period apart). A frame offered while the previous one is not drawn yet replaces
+it (a view that falls behind drops frames, it never queues them), so a slow view, or one
+whose drawing blocks, delays only its own thread. `Views` starts a session's view when it is
+first asked for (in the caller's worker thread, a few at a time: starting a viser server
+takes a moment) and stops it when the session ends, on a thread of its own.
 """
 
 from __future__ import annotations
@@ -104,6 +104,11 @@ class ViewFeeder:
             log.exception("stopping the 3D view of session %s", self.session_id)
 
     def _run(self) -> None:
+        # Drawings start at least 0.9 period apart. The publisher offers frames at the view's
+        # rate in whole ticks (at 30 Hz and 20 ms: 40, 20, 40, ... ms apart); drawn 30, 40,
+        # 30, ... ms apart, each is drawn (a burst of offers is decimated), and viser, which
+        # keeps only the newest pose of a node that its sending has not taken yet, loses one
+        # only when its thread is some 13 ms late, not 3 ms as at 20 ms apart.
         next_at = 0.0
         while not self._stop.is_set():
             self._wake.wait(1.0)
@@ -113,6 +118,7 @@ class ViewFeeder:
             if wait > 0:
                 self._stop.wait(wait)  # frames offered meanwhile replace each other
             self._wake.clear()
+            next_at = time.monotonic() + 0.9 * self.period_s
             with self._lock:
                 frame, self._frame = self._frame, None
                 settings, self._settings = self._settings, None
@@ -134,7 +140,6 @@ class ViewFeeder:
                     self.drawn += 1
             except Exception:
                 log.exception("the 3D view of session %s failed to update", self.session_id)
-            next_at = time.monotonic() + self.period_s
 
 
 class Views:
