@@ -40,6 +40,10 @@ Rejections are `{"detail": ..., "problems": ["field: reason", ...]}`.
 """
 
 
+UPLOADS_IN_FLIGHT = 8
+"""Uploads through the 3D views in flight at once at the size cap (their bytes' budget)."""
+
+
 def warm_up(dt_s: float) -> None:
     """Load (or compile) the kernel before the first tick, so that tick is not late."""
     from dataclasses import replace
@@ -66,7 +70,10 @@ def scene_view_factory() -> Callable[[str, Callable[[str, dict[str, Any]], None]
 def _viewer_router(app: FastAPI, settings: Settings) -> APIRouter | None:
     """The routes of the sessions' 3D views (app.live.viewer), when viser is installed."""
     try:
-        from app.live.viewer import viewer_router  # type: ignore[import-not-found,unused-ignore]
+        from app.live.viewer import (  # type: ignore[import-not-found,unused-ignore]
+            UploadBudget,
+            viewer_router,
+        )
     except ImportError:
         return None
 
@@ -87,10 +94,13 @@ def _viewer_router(app: FastAPI, settings: Settings) -> APIRouter | None:
         except (UnknownSession, TimeoutError):
             return None
 
+    # Uploads through the 3D views in flight at once, over all of them: 8 at the cap.
+    app.state.upload_budget = UploadBudget(UPLOADS_IN_FLIGHT * settings.max_body_bytes)
     router: APIRouter = viewer_router(
         get_view,
         start_view=start_view,
         max_upload_bytes=settings.max_body_bytes,
+        upload_budget=app.state.upload_budget,
         upload_timeout_s=settings.body_timeout_s,
         max_connections_per_view=settings.max_clients_per_session,
     )

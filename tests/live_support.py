@@ -91,3 +91,53 @@ class LiveServer:
 
     def client(self) -> httpx.Client:
         return httpx.Client(base_url=self.base_url, timeout=30)
+
+
+class ServedProcess:
+    """`expertpid serve` in a process of its own (settings as EXPERTPID_ variables), so that
+    a test's clients do not share the server's interpreter: figures such as frames delivered
+    per window are then the server's, not the test process's GIL."""
+
+    def __init__(self, tmp_path: Path, **settings: Any) -> None:
+        import os
+        import subprocess
+        import sys
+
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            self.port = int(s.getsockname()[1])
+        env = {k: v for k, v in os.environ.items() if not k.startswith("EXPERTPID_")}
+        env["EXPERTPID_DB_URL"] = f"sqlite:///{tmp_path / 'live.db'}"
+        env["EXPERTPID_LOG_LEVEL"] = "warning"
+        env.update({f"EXPERTPID_{k.upper()}": str(v) for k, v in settings.items()})
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "app.cli", "serve", "--port", str(self.port)], env=env
+        )
+        self.base_url = f"http://127.0.0.1:{self.port}"
+        self.ws_url = f"ws://127.0.0.1:{self.port}"
+
+    def __enter__(self) -> ServedProcess:
+        deadline = time.monotonic() + 120
+        while True:
+            try:
+                if httpx.get(f"{self.base_url}/api/health", timeout=5).status_code == 200:
+                    return self
+            except httpx.TransportError:
+                pass
+            if time.monotonic() > deadline or self.proc.poll() is not None:
+                self.__exit__()
+                raise RuntimeError("the server did not start")
+            time.sleep(0.2)
+
+    def __exit__(self, *exc: object) -> None:
+        import subprocess
+
+        self.proc.terminate()
+        try:
+            self.proc.wait(30)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait(10)
+
+    def client(self) -> httpx.Client:
+        return httpx.Client(base_url=self.base_url, timeout=30)
