@@ -145,7 +145,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             # by default) while another thread runs Python: keep it a small share of a period.
             sys.setswitchinterval(min(sys.getswitchinterval(), settings.live_dt_s / 20))
             app.state.live, app.state.hub, app.state.loop = manager, hub, loop
-            app.state.downloads = Downloads(settings.log_download_threads,
+            app.state.downloads = Downloads(settings.log_download_processes,
                                             settings.log_downloads_open)  # fmt: skip
             manager.start_threads()
             loop.start()
@@ -154,6 +154,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             finally:
                 loop.stop()
                 manager.close_all()
+                app.state.downloads.close()
         finally:
             jobs = getattr(app.state, "tune_jobs", None)
             if jobs is not None:

@@ -130,8 +130,8 @@ class Settings(BaseSettings):
     log_minutes: float = Field(
         5.0, gt=0, le=600, description="a session's run log keeps this many simulated minutes"
     )
-    log_download_threads: int = Field(
-        2, ge=1, le=64, description="worker threads writing run-log files (CSV, MCAP) at once"
+    log_download_processes: int = Field(
+        2, ge=1, le=64, description="worker processes building run-log files (CSV, MCAP) at once"
     )
     log_downloads_open: int = Field(
         32,

@@ -8,15 +8,16 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, ClassVar
 
 import httpx
 import pytest
-from live_support import LiveServer
+from live_support import LiveServer, ServedProcess
 from test_view import WireClient, _gui_uuid, send_message, wait_until
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
@@ -24,6 +25,7 @@ from websockets.sync.client import connect
 import app.api.exercises
 import app.api.sessions
 import app.api.tune
+import app.live.downloads
 import app.live.sessions
 import app.main
 
@@ -141,23 +143,27 @@ def test_forty_watched_views_stuck_drawing_do_not_stop_the_ticks(
 # --- run-log downloads ------------------------------------------------------------------
 
 
-def test_twenty_downloads_whose_writing_never_ends_do_not_stop_the_ticks(
+def stuck_build(*_: Any) -> bytes:
+    """A run-log file whose building never ends (until the test's release file exists), in
+    the download's worker process: it says which process it is in."""
+    folder = Path(os.environ["EXPERTPID_TEST_STUCK_DIR"])
+    (folder / f"building-{os.getpid()}-{time.monotonic_ns()}").touch()
+    while not (folder / "release").exists():
+        time.sleep(0.05)
+    return b"\x89MCAP0\r\n"
+
+
+def test_twenty_downloads_whose_building_never_ends_do_not_stop_the_ticks(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    release = threading.Event()
-    writing: list[str] = []
-
-    def stuck_mcap(*_: Any, **__: Any) -> Iterator[bytes]:
-        yield b"\x89MCAP0\r\n"  # the first piece, then a piece that never comes
-        writing.append(threading.current_thread().name)
-        release.wait()
-        yield b""
-
-    monkeypatch.setattr(app.api.sessions, "mcap_pieces", stuck_mcap)
+    stuck = tmp_path / "stuck"
+    stuck.mkdir()
+    monkeypatch.setenv("EXPERTPID_TEST_STUCK_DIR", str(stuck))  # the workers inherit it
+    monkeypatch.setattr(app.live.downloads, "build_file", stuck_build)
     answers: list[int] = []
 
     def download(url: str) -> None:
-        with httpx.stream("GET", url, timeout=60) as r:
+        with httpx.stream("GET", url, timeout=120) as r:
             answers.append(r.status_code)
             for _ in r.iter_bytes():
                 pass
@@ -172,8 +178,15 @@ def test_twenty_downloads_whose_writing_never_ends_do_not_stop_the_ticks(
                 t.start()
             wait_until(lambda: len(answers) == 20, "twenty downloads to start")
             assert answers == [200] * 20
-            threads_at_once = srv.settings.log_download_threads
-            wait_until(lambda: len(writing) == threads_at_once, "the writers to be stuck")
+            at_once = srv.settings.log_download_processes
+
+            def building() -> list[str]:
+                return [p.name for p in stuck.iterdir() if p.name.startswith("building-")]
+
+            deadline = time.monotonic() + 60  # the worker processes start
+            while len(building()) < at_once:
+                assert time.monotonic() < deadline, "the builders did not start"
+                time.sleep(0.1)
             not_slower(without, tick_figures(http), "20 downloads under way")
             advancing(http, sids)
             frames_flow(srv, sids[1])
@@ -181,12 +194,56 @@ def test_twenty_downloads_whose_writing_never_ends_do_not_stop_the_ticks(
             more = http.get(url)  # beyond the downloads open at once
             assert more.status_code == 503 and int(more.headers["retry-after"]) >= 1
             assert more.json()["problems"][0].startswith("(request): 20 run-log downloads")
-            assert not any(name == "expertpid-live" for name in writing)
+            pids = {int(name.split("-")[1]) for name in building()}
+            assert len(building()) == at_once and len(pids) == at_once  # one file each
+            assert os.getpid() not in pids  # built outside the server's process
         finally:
-            release.set()
+            (stuck / "release").touch()
             for t in threads:
-                t.join(30)
+                t.join(60)
         assert srv.app.state.downloads.active == 0
+        assert len(building()) == 20  # each was built in its turn, at_once at a time
+
+
+def test_twenty_real_mcap_downloads_at_once_do_not_slow_the_ticks(tmp_path: Path) -> None:
+    """The files built for real (a session's log of some 20 simulated seconds, 20 at once,
+    again and again for the whole window) by `expertpid serve` in a process of its own (the
+    clients' threads are not the server's): the tick's own counters as without them."""
+    with ServedProcess(tmp_path) as srv, srv.client() as http:
+        sids = []
+        for _ in range(3):
+            sid = http.post("/api/sessions", json={"real_time_factor": 10}).json()["id"]
+            assert http.post(f"/api/sessions/{sid}/start").status_code == 200
+            sids.append(sid)
+        time.sleep(2.0)  # the downloaded one paused (its log stays as it is), two run on
+        assert http.post(f"/api/sessions/{sids[0]}/pause").status_code == 200
+        without = tick_figures(http)
+        url = f"{srv.base_url}/api/sessions/{sids[0]}/log.mcap"
+        sizes: list[int] = []
+        stop = threading.Event()
+
+        def download() -> None:
+            while not stop.is_set():
+                r = httpx.get(url, timeout=120)
+                assert r.status_code == 200
+                sizes.append(len(r.content))
+
+        threads = [threading.Thread(target=download) for _ in range(20)]
+        for t in threads:
+            t.start()
+        try:
+            deadline = time.monotonic() + 120  # 20 at once, two built at a time
+            while not sizes:
+                assert time.monotonic() < deadline, "no download was served"
+                time.sleep(0.1)
+            with_ = tick_figures(http)
+        finally:
+            stop.set()
+            for t in threads:
+                t.join(120)
+        not_slower(without, with_, f"20 MCAP downloads at once ({len(sizes)} served)")
+        assert len(set(sizes)) == 1 and sizes[0] > 50_000  # the same file, every time
+        assert http.get("/api/live/stats").json()["downloads"]["active"] == 0
 
 
 # --- bodies ---------------------------------------------------------------------------------

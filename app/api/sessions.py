@@ -31,7 +31,6 @@ from app.api.deps import (
 from app.errors import BODY_RESPONSES, COMMON_RESPONSES, ApiError, Problem, problem_response
 from app.live.cases import LiveSettings
 from app.live.downloads import Busy, Downloads
-from app.live.runlog import csv_pieces, mcap_pieces
 from app.live.sessions import (
     MAX_RTF,
     MIN_RTF,
@@ -652,7 +651,7 @@ async def log_csv(session_id: str, m: Manager, request: Request) -> Response:
     downloads = _downloads(request)
     log = info.view.log
     return StreamingResponse(
-        downloads.stream(csv_pieces(log.blocks(), log.names)),
+        downloads.stream("csv", list(log.blocks()), log.names),
         media_type="text/csv",
         headers=_log_headers(m, info, "csv"),
     )
@@ -669,7 +668,7 @@ async def log_mcap(session_id: str, m: Manager, request: Request) -> Response:
     downloads = _downloads(request)
     log = info.view.log
     return StreamingResponse(
-        downloads.stream(mcap_pieces(log.blocks(), log.names, _provenance(m, info))),
+        downloads.stream("mcap", list(log.blocks()), log.names, _provenance(m, info)),
         media_type="application/octet-stream",
         headers=_log_headers(m, info, "mcap"),
     )

@@ -1,28 +1,71 @@
-"""Run-log downloads built off the tick and off the event loop, a few at a time.
+"""Run-log downloads built off the tick and off the event loop, in processes of their own.
 
-A download reads the run log of the newest snapshot (`LogView`: the tick's chunks, shared,
-never written again) and writes its file in pieces, each piece in a worker thread:
-`threads` pieces are built at once for all downloads together, and at most `open` downloads
-are under way (a new one beyond is refused with 503 and Retry-After). The pieces are
-streamed out as they come, so a download holds one piece in memory, not the file.
+A download takes the run log of the newest snapshot (`LogView`: the tick's chunks, shared,
+never written again) and builds its file (CSV or MCAP) in a worker process: writing a file
+is Python work of a client's choosing, and a thread doing it in the server's process holds
+the interpreter's lock the tick needs (20 MCAP downloads at once built in two threads made
+the tick miss two deadlines in three). `processes` files are built at once for all
+downloads together (the others wait their turn), at the lowest CPU priority; at most `open`
+downloads are under way (a new one beyond is refused with 503 and Retry-After); a built file
+is streamed out in pieces. The processes start with the first download and end with the app
+(or when the server's process is gone).
 """
 
 from __future__ import annotations
 
-from collections.abc import AsyncIterator, Iterator
+import asyncio
+import multiprocessing
+import os
+import threading
+import time
+from collections.abc import AsyncIterator, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from typing import Any
 
-from anyio import CapacityLimiter, to_thread
+import numpy as np
+
+from app.live.runlog import csv_pieces, mcap_pieces
+
+PIECE_BYTES = 256 * 1024
+"""A built file goes out in pieces of this size."""
 
 
 class Busy(Exception):
     """As many downloads as allowed are under way (503 with Retry-After)."""
 
 
+def build_file(
+    kind: str,
+    blocks: Sequence[np.ndarray],
+    names: Sequence[tuple[str, ...]],
+    metadata: dict[str, dict[str, str]],
+) -> bytes:
+    """The whole file of a run log (in a worker process): kind "csv" or "mcap"."""
+    if kind == "csv":
+        return b"".join(csv_pieces(blocks, names))
+    if kind == "mcap":
+        return b"".join(mcap_pieces(blocks, names, metadata))
+    raise ValueError(f"unknown kind of run-log file {kind!r}")
+
+
+def _worker_started(parent_pid: int) -> None:
+    """In each worker process: at the lowest CPU priority (the server's tick comes first on a
+    busy machine), and ended when the server's process is gone (however it ended)."""
+    os.nice(19)
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(1.0)
+        os._exit(0)
+
+    threading.Thread(target=watch, name="expertpid-parent-watch", daemon=True).start()
+
+
 class Downloads:
-    def __init__(self, threads: int = 2, open_at_once: int = 32) -> None:
-        self.threads = threads
+    def __init__(self, processes: int = 2, open_at_once: int = 32) -> None:
+        self.processes = processes
         self.open_at_once = open_at_once
-        self._limiter: CapacityLimiter | None = None  # made on the event loop, when first used
+        self._pool: ProcessPoolExecutor | None = None
         self.active = 0
         self.served = 0
         self.refused = 0
@@ -34,20 +77,44 @@ class Downloads:
             raise Busy(f"{self.active} run-log downloads are under way")
         self.active += 1
 
-    async def stream(self, pieces: Iterator[bytes]) -> AsyncIterator[bytes]:
-        """The pieces, each made in a worker thread (an admitted download: admit() first)."""
-        if self._limiter is None:
-            self._limiter = CapacityLimiter(self.threads)
+    def _executor(self) -> ProcessPoolExecutor:
+        if self._pool is None:
+            # spawn: a fork of this process (its threads, the tick's among them) is unsafe.
+            self._pool = ProcessPoolExecutor(
+                self.processes,
+                mp_context=multiprocessing.get_context("spawn"),
+                initializer=_worker_started,
+                initargs=(os.getpid(),),
+            )
+        return self._pool
+
+    async def stream(
+        self,
+        kind: str,
+        blocks: Sequence[np.ndarray],
+        names: Sequence[tuple[str, ...]],
+        metadata: dict[str, dict[str, str]] | None = None,
+    ) -> AsyncIterator[bytes]:
+        """The file, built in a worker process, in pieces (an admitted download: admit()
+        first; its count is given back when it ends, served or not)."""
+        future = None
         try:
-            while True:
-                piece = await to_thread.run_sync(next, pieces, None, limiter=self._limiter)
-                if piece is None:
-                    break
-                if piece:
-                    yield piece
+            future = self._executor().submit(build_file, kind, list(blocks), names, metadata or {})
+            data = await asyncio.wrap_future(future)
+            view = memoryview(data)
+            for i in range(0, len(view), PIECE_BYTES):
+                yield bytes(view[i : i + PIECE_BYTES])
             self.served += 1
         finally:
             self.active -= 1
-            close = getattr(pieces, "close", None)
-            if close is not None:
-                close()
+            if future is not None:
+                future.cancel()  # a client gone before its turn: the file is not built
+
+    def close(self) -> None:
+        """Stop the worker processes (downloads still waiting are cancelled)."""
+        pool, self._pool = self._pool, None
+        if pool is not None:
+            pool.shutdown(wait=False, cancel_futures=True)
+
+    def stats(self) -> dict[str, Any]:
+        return {"active": self.active, "served": self.served, "refused": self.refused}
