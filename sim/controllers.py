@@ -16,15 +16,17 @@ import math
 from dataclasses import dataclass, field
 
 from sim import layout as L
-from sim.expert import MAX_GAIN, RuleTable, check_band_widths
+from sim import params as P
+from sim.expert import RuleTable, check_band_widths
 
 Gains6 = tuple[float, float, float, float, float, float]
 
-TRADITIONAL_GAINS: Gains6 = (0.3, 0.1, 0.08, 0.2, 0.0, 0.0)
-"""kp_a, ki_a, kd_a, kp_l, ki_l, kd_l of the traditional PID (Table 1, 3-5 m, target ahead)."""
+TRADITIONAL_GAINS: Gains6 = P.PID_GAINS.default
+"""kp_a, ki_a, kd_a, kp_l, ki_l, kd_l of the traditional PID (Table 1, 3-5 m, target ahead;
+tests/test_kb_table1.py checks them against kb/data/table1.json)."""
 
-CONTROLLER_NAMES = ("pid", "expert", "expert-smooth")
-SMOOTHING_MODES = ("error", "time")
+CONTROLLER_NAMES: tuple[str, ...] = P.CONTROLLER.choices
+SMOOTHING_MODES: tuple[str, ...] = P.SMOOTHING.choices
 _SMOOTHING_CODES = {"none": L.SMOOTH_NONE, "error": L.SMOOTH_ERROR, "time": L.SMOOTH_TIME}
 
 
@@ -34,10 +36,10 @@ class Smoothing:
     distance_band_m / angle_band_deg centred on each threshold), "time" (a window of window_s
     after each switch) or "none"."""
 
-    mode: str = "error"
-    distance_band_m: float = 1.0
-    angle_band_deg: float = 20.0
-    window_s: float = 0.5
+    mode: str = P.SMOOTHING.default
+    distance_band_m: float = P.DISTANCE_BAND.default
+    angle_band_deg: float = P.ANGLE_BAND.default
+    window_s: float = P.WINDOW.default
 
 
 @dataclass(frozen=True, eq=False)
@@ -53,27 +55,24 @@ class ControllerSpec:
     table: RuleTable
     gains: Gains6 = TRADITIONAL_GAINS
     smoothing: Smoothing = field(default_factory=lambda: Smoothing(mode="none"))
-    derivative_tau_s: float = 0.05
-    arrival_radius_m: float = 0.0
+    derivative_tau_s: float = P.DERIVATIVE_TAU.default
+    arrival_radius_m: float = P.ARRIVAL_RADIUS.default
 
     def validate(self) -> None:
-        for i, g in enumerate(self.gains):
-            if not (math.isfinite(g) and 0.0 <= g <= MAX_GAIN):
-                raise ValueError(f"controller gain {i} must be in [0, {MAX_GAIN:g}] (got {g!r})")
-        if not (math.isfinite(self.derivative_tau_s) and self.derivative_tau_s >= 0.0):
-            raise ValueError("derivative filter time constant must be finite and >= 0")
-        if not (math.isfinite(self.arrival_radius_m) and 0.0 <= self.arrival_radius_m <= 100.0):
-            raise ValueError(
-                f"arrival radius must be in [0, 100] m (got {self.arrival_radius_m!r})"
-            )
+        """Raise ParameterError naming the run option that is outside its bounds. Every
+        number of the smoothing is within its bounds whatever the mode; the bands must also
+        fit the table's thresholds when they are in use (error mode)."""
+        P.PID_GAINS.check(self.gains)
+        P.DERIVATIVE_TAU.check(self.derivative_tau_s)
+        P.ARRIVAL_RADIUS.check(self.arrival_radius_m)
         sm = self.smoothing
+        if sm.mode not in (*SMOOTHING_MODES, "none"):
+            raise P.ParameterError("smoothing", f"{sm.mode!r}: use error or time")
+        P.DISTANCE_BAND.check(sm.distance_band_m)
+        P.ANGLE_BAND.check(sm.angle_band_deg)
+        P.WINDOW.check(sm.window_s)
         if sm.mode == "error":
             check_band_widths(self.table, sm.distance_band_m, math.radians(sm.angle_band_deg))
-        elif sm.mode == "time":
-            if not (math.isfinite(sm.window_s) and 0.0 < sm.window_s <= 60.0):
-                raise ValueError(f"smoothing window must be in (0, 60] s (got {sm.window_s!r})")
-        elif sm.mode != "none":
-            raise ValueError(f"unknown smoothing {sm.mode!r}: use error or time")
 
     @property
     def smoothing_code(self) -> int:
@@ -113,4 +112,4 @@ def make_controller(
         return expert(table, arrival_radius_m)
     if name == "expert-smooth":
         return expert_smooth(table, smoothing, arrival_radius_m)
-    raise ValueError(f"unknown controller {name!r}: use one of {', '.join(CONTROLLER_NAMES)}")
+    raise P.ParameterError("controller", f"{name!r} is not {P.CONTROLLER.bounds_text()}")

@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from sim import layout as L
+from sim import params as P
 from sim.controllers import ControllerSpec
 from sim.expert import RuleTable
 from sim.kernel import CHUNK_ROBOTS, World, advance_parallel, advance_serial, plan
@@ -29,7 +30,7 @@ from sim.metrics import initial as initial_metrics
 from sim.target import TGT_HOLD, TGT_TABLE, TargetSpec, hold
 from sim.vehicle import VehicleParams
 
-DEFAULT_DT_S = 0.02  # 50 Hz control period
+DEFAULT_DT_S: float = P.DT.default  # 50 Hz control period
 PARALLEL_FROM_ROBOT_STEPS = 500
 """The parallel build hands chunks of CHUNK_ROBOTS robots to the cores: it gains only from two
 chunks on, and below this many robot-steps per call (robots x periods) its few microseconds of
@@ -46,11 +47,19 @@ class NoiseParams:
     latency_s: command latency (Wi-Fi), rounded to whole control periods, at most 32.
     floor_std: floor unevenness, relative std of each wheel's ground speed per substep."""
 
-    pose_std_m: float = 0.0
-    yaw_std_deg: float = 0.0
-    measurement_rate_hz: float | None = None
-    latency_s: float = 0.0
-    floor_std: float = 0.0
+    pose_std_m: float = P.POSE_NOISE.default
+    yaw_std_deg: float = P.YAW_NOISE.default
+    measurement_rate_hz: float | None = P.MOCAP_RATE.default
+    latency_s: float = P.LATENCY.default
+    floor_std: float = P.FLOOR_NOISE.default
+
+    def validate(self) -> None:
+        """Raise ParameterError naming the run option outside its bounds."""
+        P.POSE_NOISE.check(self.pose_std_m)
+        P.YAW_NOISE.check(self.yaw_std_deg)
+        P.MOCAP_RATE.check(self.measurement_rate_hz)
+        P.LATENCY.check(self.latency_s)
+        P.FLOOR_NOISE.check(self.floor_std)
 
 
 MAX_STEPS = 10**9
@@ -96,45 +105,47 @@ class Case:
         return n * self.dt_s - self.metrics.steady_window_s - 1e-9
 
     def validate(self) -> None:
+        """Raise ParameterError naming the run option that the engine cannot run (its
+        bounds: sim.params). Validated once: a case is immutable, so a second call (the
+        pool's, after the builder's) returns at once."""
+        if self._valid:
+            return
         self.vehicle.validate()
         self.controller.validate()
         self.metrics.validate()
-        nz = self.noise
-        for name in ("pose_std_m", "yaw_std_deg", "latency_s", "floor_std"):
-            v = getattr(nz, name)
-            if not (math.isfinite(v) and v >= 0.0):
-                raise ValueError(f"noise.{name} must be finite and >= 0 (got {v!r})")
-        if nz.pose_std_m > 100.0 or nz.yaw_std_deg > 180.0:
-            raise ValueError("noise: pose noise is at most 100 m, yaw noise at most 180 deg")
-        if nz.floor_std > 0.5:
-            raise ValueError("noise.floor_std must be <= 0.5")
-        if nz.measurement_rate_hz is not None and not (
-            math.isfinite(nz.measurement_rate_hz) and 0.01 <= nz.measurement_rate_hz <= 1e6
-        ):
-            raise ValueError("noise.measurement_rate_hz must be in [0.01, 1e6] Hz")
-        if not (math.isfinite(self.dt_s) and 1e-4 <= self.dt_s <= 1.0):
-            raise ValueError(f"dt must be in [0.0001, 1] s (got {self.dt_s!r})")
+        self.noise.validate()
+        P.DT.check(self.dt_s)
         if self.latency_steps() > L.MAX_LATENCY_STEPS:
-            raise ValueError(
-                f"noise.latency_s is at most {L.MAX_LATENCY_STEPS * self.dt_s:g} s "
-                f"({L.MAX_LATENCY_STEPS} control periods)"
+            raise P.ParameterError(
+                P.LATENCY.name,
+                f"at most {L.MAX_LATENCY_STEPS * self.dt_s:g} s ({L.MAX_LATENCY_STEPS} "
+                f"control periods of {self.dt_s:g} s; got {self.noise.latency_s!r})",
             )
-        if not all(
-            math.isfinite(v) and abs(v) <= 1e4 for v in (*self.start, *self.formation_offset_m)
-        ):
-            raise ValueError("start pose and formation offset must be finite, within 1e4")
-        if not (
-            (math.isinf(self.duration_s) and self.duration_s > 0)
-            or (math.isfinite(self.duration_s) and 0.0 < self.duration_s <= 1e5)
-        ):
-            raise ValueError(f"duration must be in (0, 1e5] s (got {self.duration_s!r})")
+        x, y, yaw_rad = self.start
+        P.START.check((x, y, 0.0))
+        high = P.START.high
+        assert high is not None
+        # The bound is in degrees (what a person types); build_case converts the degrees to
+        # radians, so the bound is compared converted the same way (exactly at the edge).
+        if not (math.isfinite(yaw_rad) and abs(yaw_rad) <= math.radians(high)):
+            raise P.ParameterError(
+                P.START.name,
+                f"value 3 must be finite and in {P.START.bounds_text()} deg "
+                f"(got {math.degrees(yaw_rad)!r} deg)",
+            )
+        P.OFFSET.check(self.formation_offset_m)
+        if not (math.isinf(self.duration_s) and self.duration_s > 0):
+            P.DURATION.check(self.duration_s)
         n = self.n_steps
         if n is not None and n > MAX_STEPS:
-            raise ValueError(f"duration / dt is at most {MAX_STEPS:g} control periods")
-        if not (1 <= self.substeps <= 100):
-            raise ValueError("substeps must be in [1, 100]")
-        if not (0 <= self.seed < 2**63):
-            raise ValueError("seed must be in [0, 2^63)")
+            raise P.ParameterError(
+                P.DURATION.name, f"duration / dt is at most {MAX_STEPS:g} control periods"
+            )
+        P.SUBSTEPS.check(self.substeps)
+        P.SEED.check(self.seed)
+        object.__setattr__(self, "_valid", True)
+
+    _valid: bool = field(default=False, init=False, repr=False, compare=False)
 
 
 def pack_case(fp: np.ndarray, ip: np.ndarray, c: Case) -> None:
@@ -659,11 +670,16 @@ class GainEvaluator:
             angle_thresholds_rad)  # fmt: skip
         dabove[:, :nd] = base.distance_above
         aabove[:, :na] = base.angle_above
-        if nd and (np.any(np.diff(dthr[:, :nd], axis=1) <= 0.0) or np.any(dthr[:, :nd] <= 0.0)):
-            raise ValueError("distance thresholds must be positive and strictly increasing")
+        if nd and (np.any(np.diff(dthr[:, :nd], axis=1) <= 0.0) or np.any(dthr[:, :nd] <= 0.0)
+                   or np.any(dthr[:, :nd] > P.MAX_DISTANCE_THRESHOLD_M)):  # fmt: skip
+            raise P.ParameterError(
+                P.DISTANCE_THRESHOLD.name,
+                f"each candidate's must increase strictly in {P.DISTANCE_THRESHOLD.bounds_text()}",
+            )
         if na and (np.any(np.diff(athr[:, :na], axis=1) <= 0.0) or np.any(athr[:, :na] <= 0.0)
                    or np.any(athr[:, :na] >= math.pi)):  # fmt: skip
-            raise ValueError("angle thresholds must be strictly increasing in (0, pi)")
+            raise P.ParameterError(P.ANGLE_THRESHOLD.name, "each candidate's must be strictly "
+                                   "increasing in (0, pi) rad")  # fmt: skip
         fp = np.tile(template.fp, (k, 1))
         ip = np.tile(template.ip, (k, 1))
         ip[:, L.I_KB] = np.repeat(np.arange(k), n)

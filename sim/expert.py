@@ -16,17 +16,19 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from sim import params as P
+from sim.params import MAX_GAIN, MAX_THRESHOLDS, MIN_ANGLE_BAND_RAD, MIN_DISTANCE_BAND_M
+
+__all__ = ["GAIN_NAMES", "GAIN_PATHS", "MAX_GAIN", "MAX_THRESHOLDS", "MIN_ANGLE_BAND_RAD",
+           "MIN_DISTANCE_BAND_M", "Inference", "RuleTable", "check_band_widths", "infer",
+           "wrap_angle"]  # fmt: skip
+
 GAIN_NAMES = ("kp_a", "ki_a", "kd_a", "kp_l", "ki_l", "kd_l")
 """Order of the six gains everywhere: angular (kp, ki, kd), then linear (kp, ki, kd)."""
-
-MAX_GAIN = 100.0
-"""No rule of a tracking PID needs a larger gain; a larger one is a typo."""
-MAX_THRESHOLDS = 16
-"""Per axis: a table has at most 17 x 17 rules."""
-MIN_DISTANCE_BAND_M = 1e-6
-MIN_ANGLE_BAND_RAD = 1e-6
-"""A smoothing band is off (0) or at least this wide: narrower ones are not computable in
-floating point (the cubic's coefficients grow as 1/width^3)."""
+GAIN_PATHS: tuple[tuple[str, str], ...] = tuple(
+    ("angular" if name.endswith("_a") else "linear", name[:2]) for name in GAIN_NAMES
+)
+"""Each gain of GAIN_NAMES as (channel, term) of a knowledge-base rule: ("angular", "kp")..."""
 
 TWO_PI = 2.0 * math.pi
 
@@ -65,28 +67,45 @@ class RuleTable:
         self._check()
 
     def _check(self) -> None:
+        """Raise ParameterError naming the knowledge-base field (as the document spells it:
+        angle thresholds in degrees) that the table cannot hold."""
         d, a, g = self.distance_thresholds_m, self.angle_thresholds_rad, self.gains
-        for label, thr, above, upper in (
-            ("distance", d, self.distance_above, math.inf),
-            ("angle", a, self.angle_above, math.pi),
+        for param, thr, above, scale in (
+            (P.DISTANCE_THRESHOLD, d, self.distance_above, 1.0),
+            (P.ANGLE_THRESHOLD, a, self.angle_above, 180.0 / math.pi),
         ):
             if thr.ndim != 1 or above.shape != thr.shape:
-                raise ValueError(f"rule table: {label} thresholds and sides must be 1-D, one each")
+                raise P.ParameterError(param.name, "thresholds and sides must be 1-D, one each")
             if len(thr) > MAX_THRESHOLDS:
-                raise ValueError(f"rule table: at most {MAX_THRESHOLDS} {label} thresholds")
-            if not np.all(np.isfinite(thr)) or np.any(thr <= 0.0) or np.any(thr >= upper):
-                raise ValueError(f"rule table: {label} thresholds must lie in (0, {upper:g})")
-            if np.any(np.diff(thr) <= 0.0):
-                raise ValueError(f"rule table: {label} thresholds must be strictly increasing")
+                raise P.ParameterError(param.name, f"at most {MAX_THRESHOLDS} thresholds")
+            for i, t in enumerate(thr.tolist()):
+                # Checked as the simulation holds it: 5e-324 deg is 0 rad, not above 0.
+                inside = math.isfinite(t) and param.contains(t * scale)
+                if param is P.ANGLE_THRESHOLD:
+                    inside = inside and 0.0 < t < math.pi
+                if not inside:
+                    raise P.ParameterError(
+                        f"{param.name}[{i}]",
+                        f"is {t * scale!r} {param.unit} as the controller computes with it "
+                        f"({t!r} in its own units); it must lie in {param.bounds_text()}",
+                    )
+                if i and t <= thr[i - 1]:
+                    raise P.ParameterError(
+                        f"{param.name}[{i}]",
+                        "thresholds must be strictly increasing as the controller computes "
+                        f"with them ({thr[i - 1] * scale!r} then {t * scale!r} {param.unit})",
+                    )
         if g.ndim != 3 or g.shape != (len(d) + 1, len(a) + 1, 6):
-            raise ValueError(
-                f"rule table: gains must have shape ({len(d) + 1}, {len(a) + 1}, 6) for "
-                f"{len(d)} distance and {len(a)} angle thresholds (got {g.shape})"
+            raise P.ParameterError(
+                "rules",
+                f"gains must have shape ({len(d) + 1}, {len(a) + 1}, 6) for {len(d)} distance "
+                f"and {len(a)} angle thresholds (got {g.shape})",
             )
         if not np.all(np.isfinite(g)) or np.any(g < 0.0) or np.any(g > MAX_GAIN):
-            raise ValueError(f"rule table: every gain must be finite and in [0, {MAX_GAIN:g}]")
+            raise P.ParameterError("rules", f"every gain must be finite and in "
+                                   f"{P.GAIN.bounds_text()}")  # fmt: skip
         if len(self.rule_names) != g.shape[0] * g.shape[1]:
-            raise ValueError("rule table: one rule name per rule")
+            raise P.ParameterError("rules", "one rule name per rule")
 
     @property
     def n_rows(self) -> int:
@@ -303,24 +322,27 @@ def time_smooth(
 
 
 def check_band_widths(table: RuleTable, distance_band_m: float, angle_band_rad: float) -> None:
-    """Raise ValueError unless the smoothing bands fit: finite, 0 or at least the minimum
-    width, not overlapping, and inside the range of their error (e_l >= 0, |e_a| <= pi)."""
-    for label, width, thr, upper, unit, scale, minimum in (
-        ("distance band", distance_band_m, table.distance_thresholds_m, math.inf, "m", 1.0,
+    """Raise ParameterError (field distance_band_m or angle_band_deg) unless the smoothing
+    bands fit: finite, 0 or at least the minimum width, not overlapping, and inside the range
+    of their error (e_l >= 0, |e_a| <= pi)."""
+    for param, width, thr, upper, scale, minimum in (
+        (P.DISTANCE_BAND, distance_band_m, table.distance_thresholds_m, math.inf, 1.0,
          MIN_DISTANCE_BAND_M),
-        ("angle band", angle_band_rad, table.angle_thresholds_rad, math.pi, "deg",
-         180.0 / math.pi, MIN_ANGLE_BAND_RAD),
+        (P.ANGLE_BAND, angle_band_rad, table.angle_thresholds_rad, math.pi, 180.0 / math.pi,
+         MIN_ANGLE_BAND_RAD),
     ):  # fmt: skip
+        unit = param.unit
         if not math.isfinite(width) or width < 0.0:
-            raise ValueError(
-                f"{label}: width must be finite and >= 0 (got {width * scale:g} {unit})"
+            raise P.ParameterError(
+                param.name, f"width must be finite and >= 0 (got {width * scale:g} {unit})"
             )
         if width == 0.0 or len(thr) == 0:
             continue
         if width < minimum:
-            raise ValueError(
-                f"{label}: width {width * scale:g} {unit} is below the smallest computable "
-                f"width, {minimum * scale:g} {unit} (use 0 for no smoothing)"
+            raise P.ParameterError(
+                param.name,
+                f"width {width * scale:g} {unit} is below the smallest computable width, "
+                f"{minimum * scale:g} {unit} (use 0 for no smoothing)",
             )
         half = width / 2.0
         edges = np.concatenate(([0.0], thr, [upper]))
@@ -328,10 +350,11 @@ def check_band_widths(table: RuleTable, distance_band_m: float, angle_band_rad: 
         # Inner gaps hold two half bands, the outer ones one.
         room = np.concatenate(([gaps[0]], gaps[1:-1] / 2.0, [gaps[-1]]))
         if half > room.min() + 1e-12:
-            raise ValueError(
-                f"{label}: width {width * scale:g} {unit} is too wide for thresholds "
+            raise P.ParameterError(
+                param.name,
+                f"width {width * scale:g} {unit} is too wide for thresholds "
                 f"{', '.join(f'{t * scale:g}' for t in thr)} {unit}: bands would overlap "
-                f"or leave the range (at most {2 * room.min() * scale:g} {unit})"
+                f"or leave the range (at most {2 * room.min() * scale:g} {unit})",
             )
 
 
@@ -349,11 +372,11 @@ class Inference:
     angle_cubic: tuple[float, float, float, float]
 
     def channel_gains(self) -> dict[str, dict[str, float]]:
-        g = self.gains
-        return {
-            "angular": {"kp": g["kp_a"], "ki": g["ki_a"], "kd": g["kd_a"]},
-            "linear": {"kp": g["kp_l"], "ki": g["ki_l"], "kd": g["kd_l"]},
-        }
+        """{"angular": {"kp": .., "ki": .., "kd": ..}, "linear": {...}} (GAIN_PATHS)."""
+        out: dict[str, dict[str, float]] = {"angular": {}, "linear": {}}
+        for name, (channel, term) in zip(GAIN_NAMES, GAIN_PATHS, strict=True):
+            out[channel][term] = self.gains[name]
+        return out
 
 
 def infer(
@@ -367,10 +390,10 @@ def infer(
 
     With band widths > 0 the gains are the error-domain smoothed blend (SPEC §5).
     """
-    if not (math.isfinite(e_l) and math.isfinite(e_a_rad)):
-        raise ValueError("e_l and e_a must be finite")
-    if e_l < 0.0:
-        raise ValueError(f"e_l is a distance and must be >= 0 (got {e_l:g})")
+    if not math.isfinite(e_l) or e_l < 0.0:
+        raise P.ParameterError("e_l", f"is a distance and must be finite and >= 0 (got {e_l!r})")
+    if not math.isfinite(e_a_rad):
+        raise P.ParameterError("e_a", f"must be finite (got {e_a_rad!r})")
     check_band_widths(table, distance_band_m, angle_band_rad)
     abs_e_a = abs(wrap_angle(float(e_a_rad)))
     gains_out = np.zeros(6)

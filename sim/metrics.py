@@ -47,18 +47,22 @@ import numpy as np
 from numba import njit
 
 from sim import layout as L
+from sim import params as P
 
 
 @dataclass(frozen=True)
 class MetricParams:
-    tolerance_m: float = 0.1
-    steady_window_s: float = 2.0
-    heading_speed_min_m_s: float = 0.05
+    """What the metrics are measured with; defaults, units and bounds: sim.params."""
+
+    tolerance_m: float = P.TOLERANCE.default
+    steady_window_s: float = P.STEADY_WINDOW.default
+    heading_speed_min_m_s: float = P.HEADING_SPEED_MIN.default
 
     def validate(self) -> None:
-        for name, value in asdict(self).items():
-            if not (math.isfinite(value) and value > 0.0):
-                raise ValueError(f"metrics.{name} must be finite and > 0 (got {value!r})")
+        """Raise ParameterError naming the first field outside its bounds."""
+        P.TOLERANCE.check(self.tolerance_m)
+        P.STEADY_WINDOW.check(self.steady_window_s)
+        P.HEADING_SPEED_MIN.check(self.heading_speed_min_m_s)
 
 
 @dataclass(frozen=True)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+from sim import params as P
 from sim.controllers import TRADITIONAL_GAINS, Gains6, Smoothing, make_controller
 from sim.engine import DEFAULT_DT_S, Case, NoiseParams
 from sim.expert import RuleTable
@@ -23,20 +24,22 @@ _SMOOTHING = Smoothing()
 
 @dataclass(frozen=True)
 class RunSpec:
-    scenario: str = "rear"
-    controller: str = "expert-smooth"
-    seed: int = 0
-    duration_s: float | None = None  # None: 20 s, or a recorded trajectory's last time stamp
-    start: tuple[float, float, float] = (0.0, 0.0, 0.0)  # x [m], y [m], yaw [deg]
-    formation_offset_m: tuple[float, float] = (0.0, 0.0)
+    """Defaults, units and bounds of every field: sim.params."""
+
+    scenario: str = P.SCENARIO.default
+    controller: str = P.CONTROLLER.default
+    seed: int = P.SEED.default
+    duration_s: float | None = P.DURATION.default  # None: 20 s, or a recording's last time
+    start: tuple[float, float, float] = P.START.default  # x [m], y [m], yaw [deg]
+    formation_offset_m: tuple[float, float] = P.OFFSET.default
     dt_s: float = DEFAULT_DT_S
     smoothing: str = _SMOOTHING.mode
     distance_band_m: float = _SMOOTHING.distance_band_m
     angle_band_deg: float = _SMOOTHING.angle_band_deg
     window_s: float = _SMOOTHING.window_s
     pid_gains: Gains6 = TRADITIONAL_GAINS
-    arrival_radius_m: float = 0.0
-    substeps: int = 1
+    arrival_radius_m: float = P.ARRIVAL_RADIUS.default
+    substeps: int = P.SUBSTEPS.default
     vehicle: VehicleParams = field(default_factory=VehicleParams)
     noise: NoiseParams = field(default_factory=NoiseParams)
     metrics: MetricParams = field(default_factory=MetricParams)
@@ -55,7 +58,8 @@ def duration_for(target: TargetSpec, spec: RunSpec) -> float:
 
 
 def build_case(spec: RunSpec, table: RuleTable, target: TargetSpec | None = None) -> Case:
-    """The Case for a spec; raises ValueError (or ScenarioError) with a message for a person."""
+    """The Case for a spec, validated; raises ParameterError naming the run option (or
+    ScenarioError) with a message for a person."""
     tgt = target if target is not None else resolve(spec.scenario, spec.seed)
     ctl = make_controller(spec.controller, table, gains=spec.pid_gains,
                           smoothing=spec.smoothing_params,

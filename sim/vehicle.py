@@ -18,28 +18,27 @@ from dataclasses import dataclass
 from numba import njit
 
 from sim import fastmath as fm
+from sim import params as P
 
 
 @dataclass(frozen=True)
 class VehicleParams:
     """A small indoor Raspberry-Pi class robot (SPEC §1). All values are model choices: the
-    paper gives none of them."""
+    paper gives none of them. Defaults, units and bounds: sim.params."""
 
-    wheel_radius_m: float = 0.04
-    track_m: float = 0.20  # distance between the drive wheels
-    wheel_speed_max_rad_s: float = 25.0  # 1.0 m/s at the rim
-    wheel_accel_max_rad_s2: float = 50.0  # 2.0 m/s^2 at the rim
-    wheel_tau_s: float = 0.08  # inner wheel-speed loop time constant
-    command_scale: float = 4.0  # m/s per unit of u_linear, rad/s per unit of u_angular
-    speed_max_m_s: float = 0.8  # driver's limit on the linear speed set point
-    turn_rate_max_rad_s: float = 3.0  # driver's limit on the turn-rate set point
+    wheel_radius_m: float = P.WHEEL_RADIUS.default
+    track_m: float = P.TRACK.default  # distance between the drive wheels
+    wheel_speed_max_rad_s: float = P.WHEEL_SPEED_MAX.default  # 1.0 m/s at the rim
+    wheel_accel_max_rad_s2: float = P.WHEEL_ACCEL_MAX.default  # 2.0 m/s^2 at the rim
+    wheel_tau_s: float = P.WHEEL_TAU.default  # inner wheel-speed loop time constant
+    command_scale: float = P.COMMAND_SCALE.default  # m/s per unit of u_linear, rad/s per u_angular
+    speed_max_m_s: float = P.SPEED_MAX.default  # driver's limit on the linear speed set point
+    turn_rate_max_rad_s: float = P.TURN_RATE_MAX.default  # driver's limit on the turn rate
 
     def validate(self) -> None:
+        """Raise ParameterError naming the first field outside its bounds."""
         for name, value in self.__dict__.items():
-            if not (math.isfinite(value) and value > 0.0):
-                raise ValueError(f"vehicle.{name} must be finite and > 0 (got {value!r})")
-        if self.command_scale > 1000.0:
-            raise ValueError("vehicle.command_scale must be <= 1000")
+            P.PARAMS[name].check(value)
 
 
 @njit(cache=True, inline="always")

@@ -22,6 +22,7 @@ from sim import target
 from sim.engine import Batch, Case, NoiseParams, Pool, evaluate_gains, simulate
 from sim.expert import RuleTable
 from sim.metrics import METRIC_COLUMNS
+from sim.params import ParameterError
 from sim.target import parse_trajectory_csv
 
 TABLE = kb.default_document().to_table()
@@ -456,14 +457,20 @@ def test_a_long_batch_releases_the_gil():
 def test_bad_cases_and_pools_are_refused_with_a_message():
     with pytest.raises(ValueError, match="control period"):
         Batch([rear_case(), replace(rear_case(), dt_s=0.01)])
-    with pytest.raises(ValueError, match="latency"):
-        Batch([rear_case(noise=NoiseParams(latency_s=5.0))])
-    with pytest.raises(ValueError, match="angle band"):
-        Batch([rear_case(C.expert_smooth(TABLE, C.Smoothing(angle_band_deg=90.0)))])
-    with pytest.raises(ValueError, match="smallest computable"):
+    # The engine names the run option a bad parameter is (sim.params), not only in its text.
+    for field, bad in (
+        ("latency_s", rear_case(noise=NoiseParams(latency_s=5.0))),
+        ("angle_band_deg", rear_case(C.expert_smooth(TABLE, C.Smoothing(angle_band_deg=90.0)))),
+        ("distance_band_m",
+         rear_case(C.expert_smooth(TABLE, C.Smoothing(distance_band_m=1e-300)))),
+        ("mocap_rate_hz", rear_case(noise=NoiseParams(measurement_rate_hz=1e-20))),
+    ):  # fmt: skip
+        with pytest.raises(ParameterError) as err:
+            Batch([bad])
+        assert err.value.field == field
+        assert str(err.value).startswith(f"{field}: ")
+    with pytest.raises(ParameterError, match="smallest computable"):
         Batch([rear_case(C.expert_smooth(TABLE, C.Smoothing(distance_band_m=1e-300)))])
-    with pytest.raises(ValueError, match="measurement_rate_hz"):
-        Batch([rear_case(noise=NoiseParams(measurement_rate_hz=1e-20))])
     with pytest.raises(ValueError, match="at least one"):
         Batch([])
     pool = Pool(1)
@@ -474,7 +481,7 @@ def test_bad_cases_and_pools_are_refused_with_a_message():
         pool.set_table(s, TABLE)
     with pytest.raises(ValueError, match="gains must have shape"):
         evaluate_gains([rear_case()], np.zeros((2, 3, 3)))
-    with pytest.raises(ValueError, match="rule table"):
+    with pytest.raises(ParameterError, match=r"^distance_thresholds_m\[1\]: .*increasing"):
         RuleTable(np.array([3.0, 2.0]), np.zeros(2, bool), np.zeros(0), np.zeros(0, bool),
                   np.zeros((3, 1, 6)), ("a", "b", "c"))  # fmt: skip
 
