@@ -18,7 +18,8 @@ from pydantic import BaseModel, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 
-from kb.document import KnowledgeBaseError, error_location
+from kb.document import KnowledgeBaseError
+from kb.problems import Loc, cut, location, problems
 from kb.store import (
     NotFound,
     PreconditionFailed,
@@ -27,6 +28,7 @@ from kb.store import (
     StoreUnavailable,
     VersionConflict,
 )
+from sim.params import ParameterError
 
 log = logging.getLogger("expertpid.api")
 
@@ -63,7 +65,8 @@ class ApiError(Exception):
 def problem_response(
     status: int, problems: Sequence[str], headers: dict[str, str] | None = None
 ) -> JSONResponse:
-    problems = list(problems) or ["(request): rejected"]
+    # Every line is cut to a few hundred characters: an answer never echoes a large input.
+    problems = [cut(p) for p in problems] or ["(request): rejected"]
     return StrictJSONResponse(
         {"detail": "; ".join(problems), "problems": problems}, status_code=status, headers=headers
     )
@@ -72,34 +75,41 @@ def problem_response(
 _SOURCES = {"query": "query parameter", "header": "header", "path": "path parameter"}
 
 
+def _request_where(loc: Loc) -> str:
+    """Where a FastAPI request error is: `rules[0].name` in the body, `e_l (query
+    parameter)`; `(body)` for the body as a whole."""
+    source, rest = (loc[0], loc[1:]) if loc else ("body", ())
+    if source == "body":
+        return location(rest) if rest else "(body)"
+    return f"{location(rest)} ({_SOURCES.get(str(source), str(source))})"
+
+
+_WHOLE_BODY = {
+    "missing": "a JSON document is required",
+    "model_attributes_type": "must be a JSON object (Content-Type: application/json)",
+    "dict_type": "must be a JSON object (Content-Type: application/json)",
+    "model_type": "must be a JSON object (Content-Type: application/json)",
+}
+
+
 def describe_request_errors(errors: Sequence[Any]) -> tuple[int, list[str]]:
-    """FastAPI's validation errors as 'field: reason' lines, and the status they deserve
-    (400 for a body that is not JSON at all, 422 otherwise). Never includes the input."""
-    status = 422
-    lines = []
+    """FastAPI's validation errors as 'field: reason' lines (kb.problems.problems), and the
+    status they deserve (400 for a body that is not JSON at all, 422 otherwise). Never
+    includes the input."""
+    for err in errors:
+        if err.get("type") == "json_invalid":
+            loc = tuple(err.get("loc", ()))
+            reason = cut(str(err.get("ctx", {}).get("error", "JSON decode error")))
+            at = f" at character {loc[1]}" if len(loc) > 1 and isinstance(loc[1], int) else ""
+            return 400, [f"(body): not valid JSON{at} ({reason})"]
+    plain = []
     for err in errors:
         loc = tuple(err.get("loc", ()))
         kind = err.get("type", "")
-        msg = str(err.get("msg", "invalid")).removeprefix("Value error, ")
-        source, rest = (loc[0], loc[1:]) if loc else ("body", ())
-        if kind == "json_invalid":
-            status = 400
-            reason = err.get("ctx", {}).get("error", "JSON decode error")
-            where = f" at character {rest[0]}" if rest and isinstance(rest[0], int) else ""
-            lines.append(f"(body): not valid JSON{where} ({reason})")
-            continue
-        if source == "body":
-            if not rest and kind == "missing":
-                lines.append("(body): a JSON document is required")
-                continue
-            if not rest and kind in ("model_attributes_type", "dict_type", "model_type"):
-                lines.append("(body): must be a JSON object (Content-Type: application/json)")
-                continue
-            lines.append(f"{error_location(tuple(rest))}: {msg}")
-        else:
-            name = error_location(tuple(rest))
-            lines.append(f"{name} ({_SOURCES.get(str(source), str(source))}): {msg}")
-    return status, lines
+        if loc[:1] in ((), ("body",)) and len(loc) <= 1 and kind in _WHOLE_BODY:
+            err = {"loc": ("body",), "msg": _WHOLE_BODY[kind], "type": "whole_body"}
+        plain.append(err)
+    return 422, problems(plain, where=_request_where)
 
 
 _STORE_STATUS: list[tuple[type[StoreError], int]] = [
@@ -159,6 +169,11 @@ def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(KnowledgeBaseError)
     async def _kb(_request: Request, exc: KnowledgeBaseError) -> JSONResponse:
         return problem_response(422, exc.problems)
+
+    @app.exception_handler(ParameterError)
+    async def _parameter(_request: Request, exc: ParameterError) -> JSONResponse:
+        # The engine refused a run option: its field is the option's name (sim.params).
+        return problem_response(422, [cut(str(exc))])
 
     @app.exception_handler(StoreError)
     async def _store(_request: Request, exc: StoreError) -> JSONResponse:

@@ -12,6 +12,7 @@ from sqlalchemy.exc import SQLAlchemyError
 from app.main import create_app
 from app.protocol import guarded_protocol
 from app.settings import ENV_PREFIX, Settings
+from kb.problems import problems
 from kb.store import KnowledgeBaseStore, StoreError, normalize_db_url
 
 FILES_IN_RESERVE = 64
@@ -48,10 +49,9 @@ def serve(host: str | None = None, port: int | None = None, db_url: str | None =
     }
     try:
         settings = Settings(**overrides)  # type: ignore[arg-type]
-    except ValidationError as exc:
-        for err in exc.errors(include_url=False, include_input=False):
-            name = ENV_PREFIX + "_".join(str(p) for p in err["loc"]).upper()
-            print(f"expertpid: error: {name}: {err['msg']}", file=sys.stderr)
+    except ValidationError as exc:  # one message naming each setting, nothing started
+        lines = problems(exc, where=lambda loc: ENV_PREFIX + "_".join(map(str, loc)).upper())
+        print(f"expertpid: error: {'; '.join(lines)}", file=sys.stderr)
         return 2
     try:
         normalize_db_url(settings.database_url())

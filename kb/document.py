@@ -1,8 +1,10 @@
 """The knowledge-base document: the JSON a person edits, the CLI's --kb file, the REST body.
 
-Validated once, here, with messages that name the field and the reason; then compiled to the
-immutable `RuleTable` that the simulation reads. Rows run over ascending distance e_l and
-columns over ascending heading error |e_a|: ``rules[row][col]``.
+Validated once, here, with messages that name the field and the reason; validation includes
+compiling it to the immutable `RuleTable` that the simulation reads (what is accepted
+compiles: 5e-324 deg is a number in (0, 180) but 0 rad once converted, and is refused naming
+the threshold). Rows run over ascending distance e_l and columns over ascending heading error
+|e_a|: ``rules[row][col]``.
 """
 
 from __future__ import annotations
@@ -10,6 +12,7 @@ from __future__ import annotations
 import json
 import os
 import stat
+from functools import cached_property
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -24,13 +27,14 @@ from pydantic import (
     model_validator,
 )
 
-from sim.expert import MAX_GAIN, MAX_THRESHOLDS, RuleTable
+from kb.problems import MAX_PROBLEMS, problems
+from sim import params as P
+from sim.expert import GAIN_PATHS, MAX_GAIN, MAX_THRESHOLDS, RuleTable
 
-MAX_DISTANCE_M = 1000.0
+MAX_DISTANCE_M = P.MAX_DISTANCE_THRESHOLD_M
 MAX_NAME = 100
 MAX_CELLS_PER_AXIS = MAX_THRESHOLDS + 1
 """A table has at most 17 rows of 17 rules: its shape is checked before any cell is."""
-MAX_PROBLEMS = 100
 MAX_RULE_NAME = 64
 MAX_DESCRIPTION = 4000
 MAX_NOTES = 8000
@@ -41,9 +45,10 @@ inside its strings): a text with more is refused before it is parsed into object
 MAX_ARRAYS_IN_TEXT = 5 + MAX_CELLS_PER_AXIS + MAX_CELLS_PER_AXIS**2 + _MAX_TEXT
 """A rejection lists at most this many problems, then says how many more there were."""
 
-GainValue = Annotated[float, Field(ge=0.0, le=MAX_GAIN, allow_inf_nan=False)]
+GainValue = Annotated[float, Field(ge=P.GAIN.low, le=MAX_GAIN, allow_inf_nan=False)]
 Boundary = Literal["below", "above"]
-GainPath = Literal["angular.kp", "angular.ki", "angular.kd", "linear.kp", "linear.ki", "linear.kd"]
+GAIN_PATH_NAMES = tuple(f"{channel}.{term}" for channel, term in GAIN_PATHS)
+GainPath = Literal[GAIN_PATH_NAMES]  # type: ignore[valid-type]
 
 
 class Gains(BaseModel):
@@ -70,12 +75,13 @@ class Rule(BaseModel):
     )
 
 
-def _check_thresholds(values: list[float], low: float, high: float, unit: str) -> list[float]:
+def _check_thresholds(values: list[float], param: P.Param) -> list[float]:
     if len(values) > MAX_THRESHOLDS:
         raise ValueError(f"at most {MAX_THRESHOLDS} thresholds (got {len(values)})")
+    unit = param.unit
     for i, v in enumerate(values):
-        if not (low < v < high) and not (high == MAX_DISTANCE_M and v == high):
-            raise ValueError(f"threshold {i} is {v:g} {unit}, outside ({low:g}, {high:g}) {unit}")
+        if not param.contains(v):
+            raise ValueError(f"threshold {i} is {v:g} {unit}, outside {param.bounds_text()}")
         if i and v <= values[i - 1]:
             raise ValueError(
                 f"thresholds must be strictly increasing: threshold {i} ({v:g} {unit}) "
@@ -146,12 +152,12 @@ class KnowledgeBaseDocument(BaseModel):
     @field_validator("distance_thresholds_m")
     @classmethod
     def _distance_thresholds(cls, v: list[float]) -> list[float]:
-        return _check_thresholds(v, 0.0, MAX_DISTANCE_M, "m")
+        return _check_thresholds(v, P.DISTANCE_THRESHOLD)
 
     @field_validator("angle_thresholds_deg")
     @classmethod
     def _angle_thresholds(cls, v: list[float]) -> list[float]:
-        return _check_thresholds(v, 0.0, 180.0, "deg")
+        return _check_thresholds(v, P.ANGLE_THRESHOLD)
 
     @field_validator("distance_boundaries", "angle_boundaries")
     @classmethod
@@ -197,25 +203,23 @@ class KnowledgeBaseDocument(BaseModel):
     def rule_name(self, row: int, col: int) -> str:
         return self.rules[row][col].name or f"d{row}a{col}"
 
-    def to_table(self) -> RuleTable:
-        """Compile to the immutable arrays the simulation and the inference engine read."""
+    @model_validator(mode="after")
+    def _compiles(self) -> KnowledgeBaseDocument:
+        # What is accepted compiles: the table is built here, once, and kept (a document
+        # is immutable). sim's ParameterError names the field: "angle_thresholds_deg[0]: ...".
+        _ = self.table
+        return self
+
+    @cached_property
+    def table(self) -> RuleTable:
+        """The immutable arrays the simulation and the inference engine read, compiled when
+        the document was validated (a document built with model_copy(update=...) or
+        model_construct is not validated: validate it to have its table)."""
         gains = np.array(
-            [
-                [
-                    [
-                        r.angular.kp,
-                        r.angular.ki,
-                        r.angular.kd,
-                        r.linear.kp,
-                        r.linear.ki,
-                        r.linear.kd,
-                    ]
-                    for r in row
-                ]
-                for row in self.rules
-            ],
+            [[[getattr(getattr(r, channel), term) for channel, term in GAIN_PATHS] for r in row]
+             for row in self.rules],
             dtype=np.float64,
-        )
+        )  # fmt: skip
         rows, cols = self.shape
         return RuleTable(
             distance_thresholds_m=np.array(self.distance_thresholds_m, dtype=np.float64),
@@ -228,6 +232,10 @@ class KnowledgeBaseDocument(BaseModel):
             rule_names=tuple(self.rule_name(i, j) for i in range(rows) for j in range(cols)),
         )
 
+    def to_table(self) -> RuleTable:
+        """The compiled rule table (`table`)."""
+        return self.table
+
 
 class KnowledgeBaseError(ValueError):
     """A knowledge-base file or body that cannot be used; `problems` are 'where: why' lines."""
@@ -236,30 +244,6 @@ class KnowledgeBaseError(ValueError):
         self.source = source
         self.problems = problems
         super().__init__(f"{source}: " + "; ".join(problems))
-
-
-def error_location(loc: tuple[int | str, ...]) -> str:
-    """('rules', 2, 1, 'angular', 'kp') -> 'rules[2][1].angular.kp'."""
-    out = ""
-    for part in loc:
-        if isinstance(part, int):
-            out += f"[{part}]"
-        else:
-            out += ("." if out else "") + str(part)
-    return out or "(document)"
-
-
-def describe_validation_error(exc: ValidationError, limit: int = MAX_PROBLEMS) -> list[str]:
-    """One 'field: reason' line per problem, without echoing the whole input; at most
-    `limit` of them, then one line saying how many more there are."""
-    lines = []
-    for err in exc.errors(include_url=False, include_input=False)[:limit]:
-        msg = str(err["msg"]).removeprefix("Value error, ")
-        lines.append(f"{error_location(tuple(err['loc']))}: {msg}")
-    more = exc.error_count() - len(lines)
-    if more > 0:
-        lines.append(f"(document): {more} more problems not listed (only the first {limit} are)")
-    return lines
 
 
 def impossible_shape(text: str | bytes) -> str | None:
@@ -305,7 +289,7 @@ def validate_document(data: Any, source: str = "knowledge base") -> KnowledgeBas
     try:
         return KnowledgeBaseDocument.model_validate(data)
     except ValidationError as exc:
-        raise KnowledgeBaseError(source, describe_validation_error(exc)) from None
+        raise KnowledgeBaseError(source, problems(exc)) from None
 
 
 class FileRefused(ValueError):

@@ -54,12 +54,13 @@ from kb.document import (
     KnowledgeBaseDocument,
     KnowledgeBaseError,
     default_document,
-    error_location,
     validate_document,
 )
+from kb.problems import location
 
 __all__ = [
     "DEFAULT_KB_ID",
+    "MAX_VERSION",
     "AnyEtag",
     "KnowledgeBaseStore",
     "NotFound",
@@ -77,6 +78,9 @@ __all__ = [
 
 DEFAULT_KB_ID = "default"
 """The id of the default knowledge base (the paper's Table 1), seeded into a new database."""
+MAX_VERSION = 2**31 - 1
+"""Version numbers fit the column (a 32-bit integer in PostgreSQL); a larger one names no
+version (NotFound), and the REST API refuses it as a number out of range (422)."""
 
 Action = Literal["create", "import", "replace", "patch", "restore", "delete", "recreate"]
 
@@ -232,9 +236,9 @@ def check_storable(doc: KnowledgeBaseDocument) -> None:
             stack.extend(((*path, i), v) for i, v in enumerate(node))
         elif isinstance(node, str):
             if "\x00" in node:
-                problems.append(f"{error_location(path)}: must not contain the NUL character")
+                problems.append(f"{location(path)}: must not contain the NUL character")
             elif any(0xD800 <= ord(c) <= 0xDFFF for c in node):
-                problems.append(f"{error_location(path)}: contains a lone surrogate, not text")
+                problems.append(f"{location(path)}: contains a lone surrogate, not text")
     if problems:
         raise KnowledgeBaseError("knowledge base", sorted(problems))
 
@@ -650,6 +654,8 @@ class KnowledgeBaseStore:
         )
 
     def _version(self, conn: Connection, kb_id: str, n: int) -> StoredVersion:
+        if not 1 <= n <= MAX_VERSION:  # never handed to the database, which would overflow
+            raise NotFound(f"knowledge base {kb_id!r} has no version {n}")
         r = conn.execute(
             select(kb_versions).where(kb_versions.c.kb_id == kb_id, kb_versions.c.version == n)
         ).first()

@@ -8,7 +8,7 @@ import pytest
 from pydantic import ValidationError
 
 import kb
-from kb.document import MAX_PROBLEMS, describe_validation_error
+from kb.problems import MAX_PROBLEMS, problems
 
 
 def base():
@@ -25,8 +25,8 @@ def edited(path, value):
 
 
 BAD = [
-    (edited(["rules", 2, 1, "angular", "kp"], -0.1), "rules[2][1].angular.kp", "greater than"),
-    (edited(["rules", 0, 0, "linear", "kd"], 1e6), "rules[0][0].linear.kd", "less than"),
+    (edited(["rules", 2, 1, "angular", "kp"], -0.1), "rules[2][1].angular.kp", "must be >= 0"),
+    (edited(["rules", 0, 0, "linear", "kd"], 1e6), "rules[0][0].linear.kd", "must be <= 100"),
     (edited(["rules", 0, 0, "linear", "ki"], "fast"), "rules[0][0].linear.ki", "number"),
     (edited(["rules", 0, 0, "linear", "ki"], "0.3"), "rules[0][0].linear.ki", "number"),
     (edited(["rules", 0, 0, "linear", "ki"], True), "rules[0][0].linear.ki", "number"),
@@ -127,7 +127,7 @@ def test_an_impossible_shape_is_one_problem_found_before_any_cell_is_validated()
     assert len(exc.value.problems) == 54  # 9 cells x 2 channels x 3 gains
     with pytest.raises(ValidationError) as raw:
         kb.KnowledgeBaseDocument.model_validate(bad)
-    lines = describe_validation_error(raw.value, limit=5)
+    lines = problems(raw.value, limit=5)
     assert len(lines) == 6 and lines[-1] == (
         "(document): 49 more problems not listed (only the first 5 are)"
     )
