@@ -25,11 +25,12 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from app.live.sessions import KnowledgeBase, content_hash
 from app.options import RunOptions
-from kb.document import KnowledgeBaseDocument, default_document, error_location
+from kb.compiled import KnowledgeBase, compile_document
+from kb.document import default_document
+from kb.problems import problems
 from sim.engine import Batch
-from sim.expert import GAIN_NAMES
+from sim.expert import GAIN_PATHS
 from sim.metrics import Metrics
 from sim.scenarios import build_case
 from sim.target import BUILTIN
@@ -206,20 +207,9 @@ def behaviour(kb: KnowledgeBase) -> dict[str, Any]:
     rows, cols, _ = t.gains.shape
     for r in range(rows):
         for c in range(cols):
-            for k, gain in enumerate(GAIN_NAMES):
-                channel = "angular" if gain.endswith("_a") else "linear"
-                out[f"rules[{r}][{c}].{channel}.{gain[:2]}"] = float(t.gains[r, c, k])
+            for k, (channel, term) in enumerate(GAIN_PATHS):
+                out[f"rules[{r}][{c}].{channel}.{term}"] = float(t.gains[r, c, k])
     return out
-
-
-def compile_document(doc: KnowledgeBaseDocument) -> KnowledgeBase:
-    return KnowledgeBase(
-        doc.to_table(),
-        doc.name,
-        sha256=content_hash(doc.model_dump(mode="json")),
-        distance_thresholds_m=tuple(doc.distance_thresholds_m),
-        angle_thresholds_deg=tuple(doc.angle_thresholds_deg),
-    )
 
 
 _BASE: dict[str, Any] | None = None
@@ -311,12 +301,7 @@ def parse_exercise(text: str, source: str) -> Exercise:
     try:
         return Exercise.model_validate(data)
     except ValidationError as exc:
-        lines = []
-        for err in exc.errors(include_url=False, include_input=False):
-            msg = str(err["msg"]).removeprefix("Value error, ")
-            loc = tuple(err["loc"])
-            lines.append(f"{error_location(loc)}: {msg}" if loc else msg)
-        raise ExerciseError(f"{source}: " + "; ".join(lines)) from None
+        raise ExerciseError(f"{source}: " + "; ".join(problems(exc))) from None
 
 
 def load_exercises(directory: Path) -> dict[str, Exercise]:

@@ -2,9 +2,10 @@
 
 `RunOptions` is what a person sets for a simulation: the command line derives its
 `run`/`compare`/`sweep` flags from it (`--distance-band` is `distance_band_m`), and a REST
-body of a run is this model as JSON. Defaults are read from the simulation's own
-dataclasses (`RunSpec`, `VehicleParams`, `NoiseParams`, `MetricParams`), never retyped; the
-bounds also cap the work one run may ask for (at most `MAX_PERIODS` control periods).
+body of a run is this model as JSON. Each field is the parameter of the same name in
+`sim.params` (default, bounds, unit, help), never retyped, so the flags, the REST schema and
+the engine's own checks cannot disagree; beyond them, `MAX_PERIODS` caps the work one run
+may ask for.
 `to_run_spec()` gives the `sim.scenarios.RunSpec` the engine builds a case from.
 
 Importing this module has no side effects (no compilation, no I/O).
@@ -18,216 +19,99 @@ from typing import Annotated, Any
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from kb.document import MAX_GAIN
-from sim.controllers import CONTROLLER_NAMES, SMOOTHING_MODES
+from sim import params as P
 from sim.engine import NoiseParams
 from sim.metrics import MetricParams
-from sim.scenarios import DEFAULT_DURATION_S, RunSpec
+from sim.params import Param, ParameterError
+from sim.scenarios import RunSpec
 from sim.vehicle import VehicleParams
 
-__all__ = ["MAX_PERIODS", "RunOptions", "check_periods"]
+__all__ = ["MAX_PERIODS", "OPTION_PARAMS", "RunOptions", "check_periods"]
 
-_SPEC = RunSpec()
 _VEHICLE = VehicleParams()
-_NOISE = NoiseParams()
 _METRICS = MetricParams()
 
 MAX_PERIODS = 5_000_000
 """Control periods one run may take (duration / dt): about 5-10 s of computing."""
-MAX_DURATION_S = 1e5
-MIN_DT_S, MAX_DT_S = 1e-4, 1.0
-MAX_COORD_M = 1e4
-MIN_MOCAP_RATE_HZ, MAX_MOCAP_RATE_HZ = 0.1, 10_000.0
-MAX_LATENCY_PERIODS = 32  # sim.layout.MAX_LATENCY_STEPS: the command ring buffer's length
+
+
+def _bounds(p: Param) -> dict[str, Any]:
+    """A parameter's bounds as pydantic's constraints (ge/gt, le/lt)."""
+    out: dict[str, Any] = {}
+    if p.low is not None:
+        out["gt" if p.low_open else "ge"] = p.low
+    if p.high is not None:
+        out["lt" if p.high_open else "le"] = p.high
+    return out
+
 
 # Numbers must be numbers: no "0.3", no true; never NaN or an infinity.
 Number = Annotated[float, Field(strict=True, allow_inf_nan=False)]
-Coordinate = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=-MAX_COORD_M,
-                                    le=MAX_COORD_M)]  # fmt: skip
+StartValue = Annotated[float, Field(strict=True, allow_inf_nan=False, **_bounds(P.START))]
+OffsetValue = Annotated[float, Field(strict=True, allow_inf_nan=False, **_bounds(P.OFFSET))]
+GainValue = Annotated[float, Field(strict=True, allow_inf_nan=False, **_bounds(P.PID_GAINS))]
 
 
-def _opt(
-    default: Any,
-    description: str,
-    unit: str = "",
-    group: str = "scenario",
-    metavar: str | None = None,
-    **bounds: Any,
-) -> Any:
-    """A field with its unit, its help-text group and the CLI's metavar as schema extras."""
-    extra: dict[str, Any] = {"unit": unit, "group": group}
-    if "choices" in bounds:
-        extra["choices"] = extra["enum"] = list(bounds.pop("choices"))
+def _opt(name: str, group: str = "scenario", metavar: str | None = None, **kw: Any) -> Any:
+    """The field of parameter `name` (sim.params): its default, help and bounds, with its
+    unit, its help-text group and the CLI's metavar as schema extras."""
+    p = P.PARAMS[name]
+    extra: dict[str, Any] = {"unit": p.unit, "group": group}
+    if p.choices:
+        extra["choices"] = extra["enum"] = list(p.choices)
     if metavar:
         extra["metavar"] = metavar
-    return Field(default, description=description, json_schema_extra=extra, **bounds)
+    if p.size == 1 and p.kind in ("number", "integer"):
+        kw.update(_bounds(p))
+    return Field(p.default, description=p.help, json_schema_extra=extra, **kw)
 
 
 class RunOptions(BaseModel):
-    """A run of one controller on one scenario, as a person sets it up."""
+    """A run of one controller on one scenario, as a person sets it up. Every field is the
+    parameter of sim.params of the same name: its default, bounds, unit and help."""
 
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
-    scenario: str = _opt(
-        _SPEC.scenario,
-        "rear, random, line, circle, lateral, or a CSV trajectory with the header t,x,y[,z] "
-        "in seconds and metres",
-        metavar="NAME|FILE.csv",
-        min_length=1,
-        max_length=4096,
+    scenario: str = _opt("scenario", metavar="NAME|FILE.csv", min_length=1, max_length=4096)
+    controller: str = _opt("controller", "controller")
+    seed: int = _opt("seed", metavar="N", strict=True)
+    duration_s: Number | None = _opt("duration_s", metavar="S")
+    start: tuple[StartValue, StartValue, StartValue] = _opt("start", metavar="X,Y,YAW_DEG")
+    offset: tuple[OffsetValue, OffsetValue] = _opt("offset", metavar="DX,DY")
+    dt_s: Number = _opt("dt_s", metavar="S")
+    smoothing: str = _opt("smoothing", "controller")
+    distance_band_m: Number = _opt("distance_band_m", "controller", "M")
+    angle_band_deg: Number = _opt("angle_band_deg", "controller", "DEG")
+    window_s: Number = _opt("window_s", "controller", "S")
+    pid_gains: tuple[GainValue, GainValue, GainValue, GainValue, GainValue, GainValue] = _opt(
+        "pid_gains", "controller", "KPA,KIA,KDA,KPL,KIL,KDL"
     )
-    controller: str = _opt(
-        _SPEC.controller,
-        f"the controller: {', '.join(CONTROLLER_NAMES)}",
-        group="controller",
-        choices=CONTROLLER_NAMES,
-    )
-    seed: int = _opt(
-        _SPEC.seed, "seed of random scenarios and noise", metavar="N", strict=True, ge=0,
-        lt=2**63,
-    )  # fmt: skip
-    duration_s: Number | None = _opt(
-        _SPEC.duration_s,
-        f"simulated seconds (default {DEFAULT_DURATION_S:g}; a CSV runs to its last time stamp)",
-        "s",
-        metavar="S",
-        gt=0.0,
-        le=MAX_DURATION_S,
-    )
-    start: tuple[Coordinate, Coordinate, Coordinate] = _opt(
-        _SPEC.start, "UGV start pose: x [m], y [m], yaw [deg]", "m, m, deg",
-        metavar="X,Y,YAW_DEG",
-    )  # fmt: skip
-    offset: tuple[Coordinate, Coordinate] = _opt(
-        _SPEC.formation_offset_m, "formation offset from the UAV, world frame", "m",
-        metavar="DX,DY",
-    )  # fmt: skip
-    dt_s: Number = _opt(_SPEC.dt_s, "control period", "s", metavar="S", ge=MIN_DT_S, le=MAX_DT_S)
-    smoothing: str = _opt(
-        _SPEC.smoothing,
-        "expert-smooth: cubic in the error domain (error) or in time (time)",
-        group="controller",
-        choices=SMOOTHING_MODES,
-    )
-    distance_band_m: Number = _opt(
-        _SPEC.distance_band_m,
-        "error-domain band width around each e_l threshold",
-        "m",
-        "controller",
-        "M",
-        ge=0.0,
-        le=1000.0,
-    )
-    angle_band_deg: Number = _opt(
-        _SPEC.angle_band_deg,
-        "error-domain band width around each |e_a| threshold",
-        "deg",
-        "controller",
-        "DEG",
-        ge=0.0,
-        le=180.0,
-    )
-    window_s: Number = _opt(
-        _SPEC.window_s, "time-domain smoothing window", "s", "controller", "S", gt=0.0,
-        le=600.0,
-    )  # fmt: skip
-    pid_gains: tuple[Number, Number, Number, Number, Number, Number] = _opt(
-        _SPEC.pid_gains,
-        f"gains of the traditional PID, angular then linear, each in [0, {MAX_GAIN:g}]",
-        "command units",
-        "controller",
-        "KPA,KIA,KDA,KPL,KIL,KDL",
-    )
-    command_scale: Number = _opt(
-        _VEHICLE.command_scale,
-        "driver scale: m/s per unit of u_linear, rad/s per unit of u_angular",
-        "(m/s)/unit",
-        "vehicle and platform",
-        "K",
-        gt=0.0,
-        le=1000.0,
-    )
-    speed_max_m_s: Number = _opt(
-        _VEHICLE.speed_max_m_s, "driver's linear speed limit", "m/s", "vehicle and platform",
-        "M_S", gt=0.0, le=100.0,
-    )  # fmt: skip
-    turn_rate_max_rad_s: Number = _opt(
-        _VEHICLE.turn_rate_max_rad_s, "driver's turn-rate limit", "rad/s",
-        "vehicle and platform", "RAD_S", gt=0.0, le=100.0,
-    )  # fmt: skip
-    pose_noise_m: Number = _opt(
-        _NOISE.pose_std_m, "motion-capture position noise, std", "m", "vehicle and platform",
-        "M", ge=0.0, le=10.0,
-    )  # fmt: skip
-    yaw_noise_deg: Number = _opt(
-        _NOISE.yaw_std_deg, "motion-capture yaw noise, std", "deg", "vehicle and platform",
-        "DEG", ge=0.0, le=180.0,
-    )  # fmt: skip
-    mocap_rate_hz: Number | None = _opt(
-        _NOISE.measurement_rate_hz,
-        "motion-capture rate (default: every control period)",
-        "Hz",
-        "vehicle and platform",
-        "HZ",
-        ge=MIN_MOCAP_RATE_HZ,
-        le=MAX_MOCAP_RATE_HZ,
-    )
-    latency_s: Number = _opt(
-        _NOISE.latency_s,
-        f"command latency, at most {MAX_LATENCY_PERIODS} control periods",
-        "s",
-        "vehicle and platform",
-        "S",
-        ge=0.0,
-        le=MAX_LATENCY_PERIODS * MAX_DT_S,
-    )
-    floor_noise: Number = _opt(
-        _NOISE.floor_std, "floor unevenness: relative std of wheel ground speed", "",
-        "vehicle and platform", "STD", ge=0.0, le=0.5,
-    )  # fmt: skip
-    tolerance_m: Number = _opt(
-        _METRICS.tolerance_m, "settling tolerance of the time cost", "m", "metrics", "M",
-        gt=0.0, le=100.0,
-    )  # fmt: skip
-    steady_window_s: Number = _opt(
-        _METRICS.steady_window_s, "steady-state window at the end of the run", "s",
-        "metrics", "S", gt=0.0, le=MAX_DURATION_S,
-    )  # fmt: skip
-    arrival_radius_m: Number = _opt(
-        _SPEC.arrival_radius_m,
-        "within this distance of the reference point the heading command holds still "
-        "(entered below it, left beyond twice it; 0: off, as in the paper)",
-        "m",
-        "controller",
-        "M",
-        ge=0.0,
-        le=100.0,
-    )
+    command_scale: Number = _opt("command_scale", "vehicle and platform", "K")
+    speed_max_m_s: Number = _opt("speed_max_m_s", "vehicle and platform", "M_S")
+    turn_rate_max_rad_s: Number = _opt("turn_rate_max_rad_s", "vehicle and platform", "RAD_S")
+    pose_noise_m: Number = _opt("pose_noise_m", "vehicle and platform", "M")
+    yaw_noise_deg: Number = _opt("yaw_noise_deg", "vehicle and platform", "DEG")
+    mocap_rate_hz: Number | None = _opt("mocap_rate_hz", "vehicle and platform", "HZ")
+    latency_s: Number = _opt("latency_s", "vehicle and platform", "S")
+    floor_noise: Number = _opt("floor_noise", "vehicle and platform", "STD")
+    tolerance_m: Number = _opt("tolerance_m", "metrics", "M")
+    steady_window_s: Number = _opt("steady_window_s", "metrics", "S")
+    arrival_radius_m: Number = _opt("arrival_radius_m", "controller", "M")
 
     @field_validator("controller", "smoothing")
     @classmethod
     def _one_of_the_choices(cls, v: str, info: Any) -> str:
-        choices = CONTROLLER_NAMES if info.field_name == "controller" else SMOOTHING_MODES
-        if v not in choices:
-            raise ValueError(f"{v!r} is not one of {', '.join(choices)}")
-        return v
-
-    @field_validator("pid_gains")
-    @classmethod
-    def _gains_in_range(cls, v: tuple[float, ...]) -> tuple[float, ...]:
-        if not all(0.0 <= g <= MAX_GAIN for g in v):
-            raise ValueError(f"each gain must be in [0, {MAX_GAIN:g}]")
+        try:
+            P.PARAMS[info.field_name].check(v)
+        except ParameterError as exc:
+            raise ValueError(exc.message) from None
         return v
 
     @model_validator(mode="after")
     def _work_and_latency_fit(self) -> RunOptions:
         if self.duration_s is not None:
             check_periods(self.duration_s, self.dt_s, "duration_s")
-        if round(self.latency_s / self.dt_s) > MAX_LATENCY_PERIODS:
-            raise ValueError(
-                f"latency_s: at most {MAX_LATENCY_PERIODS * self.dt_s:g} s "
-                f"({MAX_LATENCY_PERIODS} control periods of {self.dt_s:g} s)"
-            )
+        P.check_latency(self.latency_s, self.dt_s)
         return self
 
     def to_run_spec(self) -> RunSpec:
@@ -255,11 +139,17 @@ class RunOptions(BaseModel):
 
 
 def check_periods(duration_s: float, dt_s: float, what: str = "duration_s") -> None:
-    """Raise ValueError when a run of duration_s at dt_s is more than MAX_PERIODS control
-    periods (also for a recorded trajectory, whose duration is its last time stamp)."""
+    """Raise ParameterError (field `what`) when a run of duration_s at dt_s is more than
+    MAX_PERIODS control periods (also for a recorded trajectory, whose duration is its last
+    time stamp): a bound on the work one request may ask for."""
     periods = duration_s / dt_s
     if not math.isfinite(periods) or periods > MAX_PERIODS:
-        raise ValueError(
-            f"{what}: {duration_s:g} s at a control period of {dt_s:g} s is {periods:.3g} "
-            f"periods; at most {MAX_PERIODS:,} (a longer period, or a shorter run)"
+        raise ParameterError(
+            what,
+            f"{duration_s:g} s at a control period of {dt_s:g} s is {periods:.3g} "
+            f"periods; at most {MAX_PERIODS:,} (a longer period, or a shorter run)",
         )
+
+
+OPTION_PARAMS: dict[str, Param] = {name: P.PARAMS[name] for name in RunOptions.model_fields}
+"""Each run option's parameter (sim.params): the CLI's help and GET /api/meta read it."""

@@ -1,6 +1,7 @@
 """`expertpid sweep`: does the paper's direction hold, and over which range of the command
-scale and of the vehicle's speed limit? One batch runs the three controllers at every grid
-point (the batch engine, so the whole grid costs about one second).
+scale and of the vehicle's speed limit? `app.runs.sweep` runs the three controllers at every
+grid point in one batch (the whole grid costs about one second); this module judges a grid
+point and prints the grid.
 
 The direction, per grid point, is the paper's claim for the rear case: expert-smooth lower than
 the traditional PID on average deviation, overshoot and time cost, not higher on steady-state
@@ -9,12 +10,7 @@ deviation, and with smoothing a max_control_jump at most half the unsmoothed exp
 
 from __future__ import annotations
 
-from dataclasses import replace
 from typing import Any
-
-from sim.controllers import CONTROLLER_NAMES
-from sim.engine import Batch
-from sim.scenarios import RunSpec, build_case
 
 CHECKS = ("average_deviation", "overshoot", "time_cost", "steady_state", "jump_halved")
 
@@ -33,24 +29,6 @@ def direction(m: dict[str, dict[str, Any]]) -> dict[str, bool]:
             for ch in ("linear", "angular")
         ),
     }
-
-
-def run_sweep(spec: RunSpec, table: Any, target: Any, scales: list[float],
-              speeds: list[float]) -> list[dict[str, Any]]:  # fmt: skip
-    grid = [(k, v) for k in scales for v in speeds]
-    cases = []
-    for k, v in grid:
-        vehicle = replace(spec.vehicle, command_scale=k, speed_max_m_s=v)
-        for name in CONTROLLER_NAMES:
-            cases.append(build_case(replace(spec, controller=name, vehicle=vehicle), table,
-                                    target))  # fmt: skip
-    metrics = Batch(cases).run()
-    out = []
-    for g, (k, v) in enumerate(grid):
-        m = {n: metrics[3 * g + i].to_dict() for i, n in enumerate(CONTROLLER_NAMES)}
-        out.append({"command_scale": k, "speed_max_m_s": v, "holds": direction(m),
-                    "metrics": m})  # fmt: skip
-    return out
 
 
 def format_sweep(rows: list[dict[str, Any]]) -> str:

@@ -82,6 +82,7 @@ class ControllerSpec:
 def traditional_pid(
     gains: Gains6 = TRADITIONAL_GAINS, arrival_radius_m: float = 0.0
 ) -> ControllerSpec:
+    P.PID_GAINS.check(gains)  # named as the run option, before its one-rule table is built
     return ControllerSpec("pid", L.CTRL_PID, RuleTable.single_rule(gains, "fixed"), gains,
                           arrival_radius_m=arrival_radius_m)  # fmt: skip
 

@@ -115,12 +115,7 @@ class Case:
         self.metrics.validate()
         self.noise.validate()
         P.DT.check(self.dt_s)
-        if self.latency_steps() > L.MAX_LATENCY_STEPS:
-            raise P.ParameterError(
-                P.LATENCY.name,
-                f"at most {L.MAX_LATENCY_STEPS * self.dt_s:g} s ({L.MAX_LATENCY_STEPS} "
-                f"control periods of {self.dt_s:g} s; got {self.noise.latency_s!r})",
-            )
+        P.check_latency(self.noise.latency_s, self.dt_s)
         x, y, yaw_rad = self.start
         P.START.check((x, y, 0.0))
         high = P.START.high

@@ -334,6 +334,19 @@ LATENCY = _p(
     low=0.0,
     high=MAX_LATENCY_PERIODS * MAX_DT_S,
 )
+
+
+def check_latency(latency_s: float, dt_s: float) -> None:
+    """Raise ParameterError unless the latency is at most MAX_LATENCY_PERIODS control
+    periods of dt_s (rounded to whole periods, as the simulation applies it)."""
+    if round(latency_s / dt_s) > MAX_LATENCY_PERIODS:
+        raise ParameterError(
+            LATENCY.name,
+            f"at most {MAX_LATENCY_PERIODS * dt_s:g} s ({MAX_LATENCY_PERIODS} control "
+            f"periods of {dt_s:g} s; got {latency_s!r})",
+        )
+
+
 FLOOR_NOISE = _p(
     "floor_noise",
     "",

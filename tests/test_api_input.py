@@ -53,10 +53,10 @@ BAD_BODIES = [
     ("not JSON at all", b"name=x", "text/plain", 422, "(body): must be a JSON object"),
     ("wrong type, name", with_(lambda d: d.__setitem__("name", 5)), None, 422, "name: "),
     ("wrong type, gain", set_gain("high"), None, 422, "rules[0][1].angular.kp: "),
-    ("NaN", raw_gain("NaN"), None, 422, "rules[0][1].angular.kp: Input should be a finite"),
-    ("Infinity", raw_gain("Infinity"), None, 422, "rules[0][1].angular.kp: Input should be a"),
+    ("NaN", raw_gain("NaN"), None, 422, "rules[0][1].angular.kp: must be a finite number"),
+    ("Infinity", raw_gain("Infinity"), None, 422, "rules[0][1].angular.kp: must be a finite"),
     ("-Infinity", raw_gain("-Infinity"), None, 422, "rules[0][1].angular.kp: "),
-    ("1e309", raw_gain("1e309"), None, 422, "rules[0][1].angular.kp: Input should be a finite"),
+    ("1e309", raw_gain("1e309"), None, 422, "rules[0][1].angular.kp: must be a finite number"),
     (
         "NaN threshold",
         with_(lambda d: d.__setitem__("distance_thresholds_m", [3.0, "x"])),
@@ -64,8 +64,8 @@ BAD_BODIES = [
         422,
         "distance_thresholds_m[1]: ",
     ),
-    ("negative gain", set_gain(-0.1), None, 422, "rules[0][1].angular.kp: Input should be greater"),
-    ("absurd gain", set_gain(1e6), None, 422, "rules[0][1].angular.kp: Input should be less"),
+    ("negative gain", set_gain(-0.1), None, 422, "rules[0][1].angular.kp: must be >= 0"),
+    ("absurd gain", set_gain(1e6), None, 422, "rules[0][1].angular.kp: must be <= 100"),
     (
         "thresholds out of order",
         with_(lambda d: d.__setitem__("distance_thresholds_m", [5.0, 3.0])),
@@ -224,24 +224,24 @@ def test_a_bad_merge_patch_is_rejected_and_changes_nothing(
         pytest.param({"e_l": "far", "e_a_deg": 0}, "e_l (query parameter): ", id="type"),
         pytest.param(
             {"e_l": "nan", "e_a_deg": 0},
-            "e_l (query parameter): Input should be a finite",
+            "e_l (query parameter): must be a finite number",
             id="nan",
         ),
         pytest.param({"e_l": 1, "e_a_deg": "inf"}, "e_a_deg (query parameter): ", id="inf"),
         pytest.param({"e_l": 1, "e_a_deg": "1e309"}, "e_a_deg (query parameter): ", id="1e309"),
         pytest.param(
             {"e_l": -1, "e_a_deg": 0},
-            "e_l (query parameter): Input should be greater",
+            "e_l (query parameter): must be >= 0",
             id="negative",
         ),
         pytest.param(
             {"e_l": 1, "e_a_deg": 0, "distance_band_m": 3},
-            "distance_band_m (query parameter): distance band: width 3 m is too wide",
+            "distance_band_m (query parameter): width 3 m is too wide",
             id="band too wide",
         ),
         pytest.param(
             {"e_l": 1, "e_a_deg": 0, "angle_band_deg": 100},
-            "angle_band_deg (query parameter): angle band",
+            "angle_band_deg (query parameter): width 100 deg is too wide",
             id="angle band",
         ),
         pytest.param(

@@ -273,6 +273,7 @@ def test_the_openapi_schema_lists_the_whole_api_with_examples(client: TestClient
     operations = {(method.upper(), path) for path, item in spec["paths"].items() for method in item}
     assert operations == {
         ("GET", "/api/health"),
+        ("GET", "/api/meta"),
         ("GET", "/api/kbs"),
         ("POST", "/api/kbs"),
         ("POST", "/api/kbs/import"),

@@ -7,21 +7,15 @@ from typing import Annotated, Any
 
 from anyio import CapacityLimiter, to_thread
 from fastapi import APIRouter, Path, Request
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from app.access import INSTRUCTOR_RESPONSES, InstructorOnly
-from app.api.kbs import _parse_json_body, strict_document
-from app.api.sessions import _problems
+from app.api.deps import Id, json_object, strict_document, validated
 from app.errors import BODY_RESPONSES, COMMON_RESPONSES, ApiError, Problem
-from app.exercises import (
-    Exercise,
-    ResultsBook,
-    check,
-    compile_document,
-    forbidden_changes,
-)
-from app.live.sessions import KnowledgeBase, SessionManager, UnknownSession
+from app.exercises import Exercise, ResultsBook, check, forbidden_changes
+from app.live.sessions import SessionManager, UnknownSession
 from app.ratelimit import CHECK_RATE, RATE_RESPONSES
+from kb.compiled import KnowledgeBase, compile_document
 
 router = APIRouter(prefix="/api/exercises", tags=["exercises"], responses=COMMON_RESPONSES)
 
@@ -36,7 +30,7 @@ class CheckRequest(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    session_id: str | None = Field(None, pattern=r"^[A-Za-z0-9_-]{1,64}$")
+    session_id: Id | None = None
     document: dict[str, Any] | None = Field(None, description="a knowledge-base document")
     student: str | None = Field(
         None,
@@ -123,14 +117,7 @@ async def check_exercise(exercise_id: ExerciseId, request: Request) -> dict[str,
     each such field named. The result is kept for the instructor's list under `student`
     (or the session id)."""
     ex = _exercise(request, exercise_id)
-    raw = await request.body()
-    data = _parse_json_body(raw, empty=(422, "(body): a JSON object is required"), merge=True)
-    if not isinstance(data, dict):
-        raise ApiError(422, ["(body): must be a JSON object"])
-    try:
-        body = CheckRequest.model_validate(data)
-    except ValidationError as exc:
-        raise ApiError(422, _problems(exc)) from None
+    body = validated(CheckRequest, json_object(await request.body()))
     kb: KnowledgeBase
     if body.session_id is not None:
         m: SessionManager = request.app.state.live

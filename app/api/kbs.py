@@ -3,19 +3,27 @@ inference. Every write to an existing knowledge base needs If-Match (428 without
 
 from __future__ import annotations
 
-import json
 import math
 import re
-from collections.abc import Callable
-from typing import Annotated, Any, TypeVar
+from typing import Annotated, Any
 
 from anyio import to_thread
 from fastapi import APIRouter, Path, Query, Request, Response
-from pydantic import BeforeValidator, ValidationError
+from pydantic import BeforeValidator
 from starlette.convertors import StringConvertor, register_url_convertor
 
 from app.access import INSTRUCTOR_RESPONSES, InstructorOnly
-from app.api.deps import Precondition, Store, quote_etag
+from app.api.deps import (
+    ID_PATTERN,
+    Precondition,
+    Store,
+    check_read_only,
+    document_body,
+    off_the_loop,
+    parse_json_body,
+    quote_etag,
+    strict_document,
+)
 from app.errors import (
     BODY_RESPONSES,
     COMMON_RESPONSES,
@@ -33,22 +41,17 @@ from app.schemas import (
     KnowledgeBaseRead,
     KnowledgeBaseSummary,
     MatchedRule,
-    ReadOnlySent,
     Smoothing,
     VersionList,
     VersionRead,
     VersionSummary,
     table1_example,
 )
-from kb.document import (
-    KnowledgeBaseDocument,
-    KnowledgeBaseError,
-    describe_validation_error,
-    dump_document,
-    impossible_shape,
-)
-from kb.store import DEFAULT_KB_ID, StoredKnowledgeBase, VersionInfo
-from sim.expert import infer, wrap_angle
+from kb.document import KnowledgeBaseDocument, dump_document
+from kb.store import DEFAULT_KB_ID, MAX_VERSION, StoredKnowledgeBase, VersionInfo
+from sim import params as P
+from sim.expert import MIN_ANGLE_BAND_RAD, MIN_DISTANCE_BAND_M, infer, wrap_angle
+from sim.params import ParameterError
 
 
 class KbIdSegment(StringConvertor):
@@ -64,25 +67,6 @@ register_url_convertor("kb_id", KbIdSegment())
 router = APIRouter(prefix="/api/kbs", tags=["knowledge bases"], responses=COMMON_RESPONSES)
 WRITE = [InstructorOnly]
 """Every write to the shared library: the instructor token when one is set (app.access)."""
-
-ID_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
-MAX_VERSION = 2**31 - 1
-MAX_NESTING = 32  # a knowledge base nests 5 deep; deeper is not one
-T = TypeVar("T")
-MIN_DISTANCE_BAND_M = 1e-6
-"""Narrower smoothing bands are refused: their weight cubics (~1/width^3) overflow."""
-MIN_ANGLE_BAND_DEG = math.degrees(1e-6)
-
-
-def _band_parameter(message: str) -> str:
-    """Which query parameter a band-width error from inference is about."""
-    low = message.lower()
-    if "angle" in low and "distance" not in low:
-        return "angle_band_deg"
-    if "distance" in low and "angle" not in low:
-        return "distance_band_m"
-    return "distance_band_m, angle_band_deg"
-
 
 KbId = Annotated[
     str,
@@ -173,113 +157,6 @@ def _created(response: Response, request: Request, kb: StoredKnowledgeBase) -> K
     return _with_etag(response, kb)
 
 
-def strict_document(data: Any, source: str) -> KnowledgeBaseDocument:
-    """Validate without type coercion: "0.3" is not a gain, 1 is not "1" (the OpenAPI schema
-    says number, and a client sending a string has a bug worth hearing about)."""
-    if not isinstance(data, dict):
-        raise ApiError(422, ["(body): must be a JSON object"])
-    try:
-        return KnowledgeBaseDocument.model_validate(data, strict=True)
-    except ValidationError as exc:
-        raise KnowledgeBaseError(source, describe_validation_error(exc)) from None
-
-
-def _check_read_only(data: dict[str, Any], kb_id: str | None) -> None:
-    sent = data.get("id")
-    if kb_id is not None and sent is not None and sent != kb_id:
-        raise ApiError(
-            422, [f"id: is read-only and must match the path ({kb_id!r}), or be left out"]
-        )
-
-
-UTF8_BOM = b"\xef\xbb\xbf"
-
-
-def _parse_json_body(
-    raw: bytes, *, empty: tuple[int, str] | None = None, merge: bool = False
-) -> Any:
-    """A JSON body, by one rule for every endpoint that takes one: UTF-8 (RFC 8259), a
-    leading byte order mark ignored; UTF-16 or UTF-32 is refused.
-
-    NaN and infinities parse here and are rejected by the document's validation, which names
-    the field they are in."""
-    raw = raw.removeprefix(UTF8_BOM)
-    if raw.startswith((b"\xff\xfe", b"\xfe\xff")) or b"\x00" in raw[:4]:
-        raise ApiError(400, ["(body): not UTF-8 text (UTF-16 or UTF-32; JSON is UTF-8)"])
-    try:
-        text = raw.decode("utf-8")
-    except UnicodeDecodeError:
-        raise ApiError(400, ["(body): not UTF-8 text"]) from None
-    if not text.strip():
-        status, problem = empty or (400, "(body): empty; a JSON document is required")
-        raise ApiError(status, [problem])
-    if not merge and (too_big := impossible_shape(raw)):
-        raise ApiError(422, [too_big])
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise ApiError(
-            400,
-            [f"(body): not valid JSON at line {exc.lineno}, column {exc.colno} ({exc.msg})"],
-        ) from None
-    except RecursionError:
-        raise ApiError(400, ["(body): nested too deeply to be a knowledge base"]) from None
-    except ValueError as exc:  # e.g. an integer with too many digits
-        raise ApiError(400, [f"(body): {exc}"]) from None
-    if merge and _object_depth(data) > MAX_NESTING:  # merge_patch recurses into objects
-        raise ApiError(400, ["(body): nested too deeply to be a knowledge base"])
-    return data
-
-
-def _is_json(request: Request) -> bool:
-    media = request.headers.get("content-type", "").split(";")[0].strip().lower()
-    return media == "application/json" or (media.startswith("application/") and
-                                            media.endswith("+json"))  # fmt: skip
-
-
-def _document_from_body(raw: bytes, kb_id: str | None, source: str) -> KnowledgeBaseDocument:
-    """Parse and validate a POST or PUT body, once: the read-only fields GET adds are checked
-    (`id` must match the path) and dropped, the rest is the document, validated strictly."""
-    data = _parse_json_body(raw, empty=(422, "(body): a JSON document is required"))
-    if not isinstance(data, dict):
-        raise ApiError(422, ["(body): must be a JSON object"])
-    sent = {k: data[k] for k in READ_ONLY_FIELDS if k in data}
-    try:
-        ReadOnlySent.model_validate(sent)
-    except ValidationError as exc:
-        raise KnowledgeBaseError(source, describe_validation_error(exc)) from None
-    _check_read_only(data, kb_id)
-    return strict_document({k: v for k, v in data.items() if k not in READ_ONLY_FIELDS}, source)
-
-
-async def off_the_loop(request: Request, work: Callable[[], T]) -> T:
-    """Run CPU-bound work (parsing and validating a body) in a worker thread, a few at a time
-    (app.state.validation_limiter), so that the event loop keeps answering meanwhile."""
-    limiter = getattr(request.app.state, "validation_limiter", None)
-    return await to_thread.run_sync(work, limiter=limiter)
-
-
-async def document_body(
-    request: Request, kb_id: str | None = None, source: str = "body"
-) -> KnowledgeBaseDocument:
-    if not _is_json(request):
-        raise ApiError(422, ["(body): must be a JSON object (Content-Type: application/json)"])
-    raw = await request.body()
-    return await off_the_loop(request, lambda: _document_from_body(raw, kb_id, source))
-
-
-def _object_depth(data: Any) -> int:
-    """How deep objects nest in objects (what merge_patch recurses into); lists are not
-    walked, so that a large table costs nothing here."""
-    deepest, stack = 0, [(data, 1)]
-    while stack:
-        node, d = stack.pop()
-        if isinstance(node, dict):
-            deepest = max(deepest, d)
-            stack.extend((v, d + 1) for v in node.values() if isinstance(v, dict))
-    return deepest
-
-
 def merge_patch(target: Any, patch: Any) -> Any:
     """RFC 7386 JSON merge patch."""
     if not isinstance(patch, dict):
@@ -347,7 +224,7 @@ async def import_kb(store: Store, request: Request, response: Response) -> Knowl
     """The body is the file's bytes, exactly as `GET /api/kbs/{id}/export` wrote them or
     as the CLI's --kb reads them (any Content-Type). Creates a new knowledge base."""
     raw = await request.body()
-    doc = await off_the_loop(request, lambda: strict_document(_parse_json_body(raw), "import"))
+    doc = await off_the_loop(request, lambda: strict_document(parse_json_body(raw), "import"))
     kb = await to_thread.run_sync(lambda: store.create(doc, action="import"))
     return _created(response, request, kb)
 
@@ -442,10 +319,10 @@ async def patch_kb(
             ],
         )
     raw = await request.body()
-    patch = await off_the_loop(request, lambda: _parse_json_body(raw, merge=True))
+    patch = await off_the_loop(request, lambda: parse_json_body(raw, merge=True))
     if not isinstance(patch, dict):
         raise ApiError(422, ["(body): a merge patch of a knowledge base must be a JSON object"])
-    _check_read_only(patch, kb_id)
+    check_read_only(patch, kb_id)
     patch = {k: v for k, v in patch.items() if k not in READ_ONLY_FIELDS}
 
     def apply(current: KnowledgeBaseDocument) -> KnowledgeBaseDocument:
@@ -543,43 +420,35 @@ def infer_gains(
     distance_band_m: Annotated[
         float,
         Query(
-            ge=0.0,
+            ge=P.DISTANCE_BAND.low,
+            le=P.DISTANCE_BAND.high,
             allow_inf_nan=False,
-            description="smoothing band width on e_l, m: 0 (none) or at least 1e-6",
+            description=f"smoothing band width on e_l, m: 0 (none) or at least "
+            f"{MIN_DISTANCE_BAND_M:g}, at most {P.DISTANCE_BAND.high:g}",
         ),
     ] = 0.0,
     angle_band_deg: Annotated[
         float,
         Query(
-            ge=0.0,
+            ge=P.ANGLE_BAND.low,
+            le=P.ANGLE_BAND.high,
             allow_inf_nan=False,
-            description="smoothing band width on |e_a|, deg: 0 (none) or at least 5.73e-5 "
-            "(1e-6 rad)",
+            description=f"smoothing band width on |e_a|, deg: 0 (none) or at least "
+            f"{math.degrees(MIN_ANGLE_BAND_RAD):.3g} ({MIN_ANGLE_BAND_RAD:g} rad), at most "
+            f"{P.ANGLE_BAND.high:g}",
         ),
     ] = 0.0,
 ) -> InferenceResult:
     """e_a is wrapped to (-180, 180] as in the controller; the table reads |e_a|. With a
     band width > 0 the gains are the smoothed blend of SPEC §5 (error domain), and
     `smoothing` gives the matched rule's share and the weight cubics in force."""
-    for param, width, least, unit in (
-        ("distance_band_m", distance_band_m, MIN_DISTANCE_BAND_M, "m"),
-        ("angle_band_deg", angle_band_deg, MIN_ANGLE_BAND_DEG, "deg"),
-    ):
-        if 0.0 < width < least:
-            raise ApiError(
-                422,
-                [
-                    f"{param} (query parameter): a band narrower than {least:.3g} {unit} "
-                    "cannot be evaluated; use 0 for no smoothing"
-                ],
-            )
     kb = store.get(kb_id)
     table = kb.document.to_table()
     e_a_rad = math.radians(e_a_deg)
     try:
         result = infer(table, e_l, e_a_rad, distance_band_m, math.radians(angle_band_deg))
-    except (ValueError, ArithmeticError) as exc:
-        raise ApiError(422, [f"{_band_parameter(str(exc))} (query parameter): {exc}"]) from None
+    except ParameterError as exc:  # a band width that does not fit this table
+        raise ApiError(422, [f"{exc.field} (query parameter): {exc.message}"]) from None
     numbers = [*result.gains.values(), result.share, *result.distance_cubic, *result.angle_cubic]
     if not all(math.isfinite(v) for v in numbers):
         raise ApiError(

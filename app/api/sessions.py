@@ -9,35 +9,38 @@ from typing import Annotated, Any
 
 from anyio import to_thread
 from fastapi import APIRouter, Body, Depends, Query, Request, Response, WebSocket
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field
 
 from app.access import INSTRUCTOR_RESPONSES, InstructorOnly
-from app.api.kbs import _document_from_body, _parse_json_body, off_the_loop
+from app.api.deps import (
+    Id,
+    VersionNumber,
+    draft_kb,
+    json_object,
+    off_the_loop,
+    parse_json_body,
+    stored_kb,
+    validated,
+)
 from app.errors import BODY_RESPONSES, COMMON_RESPONSES, ApiError, Problem, problem_response
 from app.live.runlog import write_csv, write_mcap
 from app.live.sessions import (
     MAX_RTF,
     MIN_RTF,
     BadSetting,
-    KnowledgeBase,
     Session,
     SessionLimit,
     SessionManager,
     UnknownSession,
-    content_hash,
     frame_text,
 )
 from app.live.telemetry import TelemetryHub
 from app.options import RunOptions
 from app.ratelimit import SESSION_RATE
 from app.version import PROJECT_VERSION
-from kb.document import KnowledgeBaseDocument, default_document, error_location
-from kb.store import DEFAULT_KB_ID, KnowledgeBaseStore, NotFound
 from sim import layout as L
+from sim.params import MAX_COORD_M
 from sim.target import ScenarioError, parse_trajectory_csv
-
-ID_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
-MAX_CSV_BYTES = 8 * 1024 * 1024
 
 router = APIRouter(prefix="/api/sessions", tags=["live sessions"], responses=COMMON_RESPONSES)
 stats_router = APIRouter(prefix="/api/live", tags=["live sessions"], responses=COMMON_RESPONSES)
@@ -53,25 +56,25 @@ class SessionCreate(RunOptions):
     defaults), the knowledge base to run (default: the stored default, newest version) and
     the real-time factor."""
 
-    kb_id: str | None = Field(None, pattern=ID_PATTERN, description="a stored knowledge base")
-    kb_version: int | None = Field(
-        None, strict=True, ge=1, description="its version (default: the newest)"
-    )
+    kb_id: Id | None = Field(None, description="a stored knowledge base")
+    kb_version: VersionNumber | None = Field(None, description="its version (default: the newest)")
     real_time_factor: RealTimeFactor = Field(1.0, description="simulated s per wall s")
 
 
 class KnowledgeBaseRef(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    kb_id: str = Field(pattern=ID_PATTERN)
-    version: int | None = Field(None, strict=True, ge=1, description="default: the newest")
+    kb_id: Id
+    version: VersionNumber | None = Field(None, description="default: the newest")
 
 
 class UavPosition(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    x: float = Field(strict=True, allow_inf_nan=False, ge=-1e4, le=1e4, description="[m]")
-    y: float = Field(strict=True, allow_inf_nan=False, ge=-1e4, le=1e4, description="[m]")
+    x: float = Field(strict=True, allow_inf_nan=False, ge=-MAX_COORD_M, le=MAX_COORD_M,
+                     description="[m]")  # fmt: skip
+    y: float = Field(strict=True, allow_inf_nan=False, ge=-MAX_COORD_M, le=MAX_COORD_M,
+                     description="[m]")  # fmt: skip
 
 
 class RunLogInfo(BaseModel):
@@ -157,63 +160,8 @@ def _session(m: SessionManager, session_id: str) -> Session:
         raise _missing(session_id) from None
 
 
-# --- knowledge bases ----------------------------------------------------------------------
-
-
-def _compiled(doc: KnowledgeBaseDocument, **where: Any) -> KnowledgeBase:
-    return KnowledgeBase(
-        doc.to_table(), doc.name,
-        distance_thresholds_m=tuple(doc.distance_thresholds_m),
-        angle_thresholds_deg=tuple(doc.angle_thresholds_deg), **where,
-    )  # fmt: skip
-
-
-def stored_kb(
-    store: KnowledgeBaseStore, kb_id: str | None, version: int | None, field: str = "kb_id"
-) -> KnowledgeBase:
-    """A stored knowledge base (newest version unless one is named); without an id the
-    default one, or the bundled Table 1 if the default was deleted."""
-    if kb_id is None:
-        try:
-            kb = store.get(DEFAULT_KB_ID)
-        except NotFound:
-            doc = default_document()
-            return _compiled(doc, sha256=content_hash(doc.model_dump(mode="json")))
-        return _compiled(kb.document, kb_id=kb.id, version=kb.version)
-    try:
-        if version is None:
-            kb = store.get(kb_id)
-            return _compiled(kb.document, kb_id=kb.id, version=kb.version)
-        v = store.version(kb_id, version)
-    except NotFound:
-        what = f"{kb_id!r}" if version is None else f"{kb_id!r} version {version}"
-        raise ApiError(422, [f"{field}: no knowledge base {what}"]) from None
-    if v.document is None:
-        raise ApiError(422, [f"{field}: version {version} of {kb_id!r} is a deletion"])
-    return _compiled(v.document, kb_id=kb_id, version=version)
-
-
-def draft_kb(raw: bytes) -> KnowledgeBase:
-    """A draft document, parsed and validated as POST /api/kbs does it."""
-    doc = _document_from_body(raw, None, "body")
-    return _compiled(doc, sha256=content_hash(doc.model_dump(mode="json")))
-
-
-def _problems(exc: ValidationError) -> list[str]:
-    """'field: reason' lines; a check across fields names its field in its message."""
-    lines = []
-    for err in exc.errors(include_url=False, include_input=False):
-        msg = str(err["msg"]).removeprefix("Value error, ")
-        loc = tuple(err["loc"])
-        lines.append(f"{error_location(loc)}: {msg}" if loc else msg)
-    return lines
-
-
 def _options(data: dict[str, Any]) -> tuple[RunOptions, float, str | None, int | None]:
-    try:
-        body = SessionCreate.model_validate(data)
-    except ValidationError as exc:
-        raise ApiError(422, _problems(exc)) from None
+    body = validated(SessionCreate, data)
     opts = RunOptions.model_validate(body.model_dump(include=set(RunOptions.model_fields)))
     return opts, body.real_time_factor, body.kb_id, body.kb_version
 
@@ -240,18 +188,6 @@ def _body_schema(model: type[BaseModel], patch: bool = False) -> dict[str, Any]:
     return {"required": not patch, "content": {"application/json": {"schema": schema}}}
 
 
-async def _json_object(request: Request, optional: bool = False) -> dict[str, Any]:
-    """The body as a JSON object, parsed as the library parses its bodies; empty: {} when
-    optional."""
-    raw = await request.body()
-    if optional and not raw.strip():
-        return {}
-    data = _parse_json_body(raw, empty=(422, "(body): a JSON object is required"), merge=True)
-    if not isinstance(data, dict):
-        raise ApiError(422, ["(body): must be a JSON object"])
-    return data
-
-
 @router.post(
     "",
     status_code=201,
@@ -269,7 +205,7 @@ async def create_session(m: Manager, request: Request, response: Response) -> Se
     """Fields are `expertpid run`'s options, all optional with the CLI's defaults, plus
     kb_id / kb_version and real_time_factor (no body: all defaults). The answer names the
     viewer URL."""
-    data = await _json_object(request, optional=True)
+    data = json_object(await request.body(), optional=True)
     data.setdefault("dt_s", m.dt_s)  # the server's control period unless one is asked for
     opts, rtf, kb_id, kb_version = _options(data)
     store = request.app.state.store
@@ -351,7 +287,7 @@ async def patch_session(
     """Any fields of POST's body; the others stay. null sets an optional field back to its
     default. The robot's state carries on; a new start pose applies at the next reset."""
     s = _session(m, session_id)
-    sent = await _json_object(request)
+    sent = json_object(await request.body())
     with m.lock:
         current = m.settings_of(s)
     merged = {k: v for k, v in {**current, **sent}.items() if v is not None}
@@ -413,7 +349,7 @@ KB_BODY: dict[str, Any] = {
         "application/json": {
             "schema": {
                 "oneOf": [
-                    {"$ref": "#/components/schemas/KnowledgeBaseRef"},
+                    KnowledgeBaseRef.model_json_schema(),
                     {"$ref": "#/components/schemas/KnowledgeBaseDocument"},
                 ]
             }
@@ -433,18 +369,16 @@ async def put_session_kb(session_id: str, m: Manager, request: Request) -> Sessi
     it) or `{"kb_id": ..., "version": ...}` for a stored one (version: default newest)."""
     _session(m, session_id)
     raw = await request.body()
-    data = _parse_json_body(raw, empty=(422, "(body): a JSON document is required"))
+    # Parsed once; a draft is validated (and compiled) once, off the event loop.
+    data = parse_json_body(raw, empty=(422, "(body): a JSON document is required"))
     if not isinstance(data, dict):
         raise ApiError(422, ["(body): must be a JSON object"])
     if "kb_id" in data:
-        try:
-            ref = KnowledgeBaseRef.model_validate(data)
-        except ValidationError as exc:
-            raise ApiError(422, _problems(exc)) from None
+        ref = validated(KnowledgeBaseRef, data)
         store = request.app.state.store
         kb = await to_thread.run_sync(lambda: stored_kb(store, ref.kb_id, ref.version))
     else:
-        kb = await off_the_loop(request, lambda: draft_kb(raw))
+        kb = await off_the_loop(request, lambda: draft_kb(data))
     try:
         s = m.update(session_id, kb=kb)
     except UnknownSession:

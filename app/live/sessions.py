@@ -9,8 +9,6 @@ for clients (telemetry frames, events) is handed to `publish` after the lock is 
 
 from __future__ import annotations
 
-import hashlib
-import json
 import logging
 import math
 import secrets
@@ -26,10 +24,12 @@ import numpy as np
 
 from app.live.runlog import RunLog
 from app.options import RunOptions
+from kb.compiled import KnowledgeBase
 from sim import layout as L
 from sim.engine import Case, Pool
-from sim.expert import RuleTable, infer, wrap_angle
+from sim.expert import GAIN_NAMES, infer, wrap_angle
 from sim.metrics import METRIC_COLUMNS, finalize_array
+from sim.params import ParameterError
 from sim.scenarios import build_case
 from sim.target import (
     BUILTIN,
@@ -51,22 +51,6 @@ MIN_RTF, MAX_RTF = 0.1, 10.0
 EXPIRE_CHECK_S = 1.0
 
 
-ENGINE_NAMES = (
-    ("latency", "latency_s"), ("pose noise", "pose_noise_m"), ("pose_std", "pose_noise_m"),
-    ("yaw", "yaw_noise_deg"), ("floor", "floor_noise"), ("measurement_rate", "mocap_rate_hz"),
-    ("window", "window_s"), ("distance band", "distance_band_m"), ("angle band", "angle_band_deg"),
-    ("band", "distance_band_m"), ("arrival", "arrival_radius_m"), ("start", "start"),
-    ("offset", "offset"), ("duration", "duration_s"), ("gain", "pid_gains"),
-    ("tolerance", "tolerance_m"), ("steady", "steady_window_s"), ("seed", "seed"),
-)  # fmt: skip
-"""The option a message of the engine's validation is about (by a word in it)."""
-
-
-def _option_named_in(message: str) -> str:
-    low = message.lower()
-    return next((opt for word, opt in ENGINE_NAMES if word in low), "(settings)")
-
-
 class UnknownSession(KeyError):
     """No session has this id (404)."""
 
@@ -86,30 +70,6 @@ class BadSetting(ValueError):
         self.problems = problems
         self.status = status
         super().__init__("; ".join(problems))
-
-
-@dataclass(frozen=True)
-class KnowledgeBase:
-    """A knowledge base as a session runs it: its compiled table and where it came from
-    (a stored version, or a draft known by the hash of its content)."""
-
-    table: RuleTable
-    name: str
-    kb_id: str | None = None
-    version: int | None = None
-    sha256: str | None = None
-    distance_thresholds_m: tuple[float, ...] = ()
-    angle_thresholds_deg: tuple[float, ...] = ()
-
-    def provenance(self) -> dict[str, Any]:
-        return {"kb_id": self.kb_id, "version": self.version, "sha256": self.sha256,
-                "name": self.name}  # fmt: skip
-
-
-def content_hash(document: dict[str, Any]) -> str:
-    """sha256 of a document's canonical JSON (sorted keys, no spaces)."""
-    text = json.dumps(document, sort_keys=True, separators=(",", ":"), allow_nan=False)
-    return hashlib.sha256(text.encode()).hexdigest()
 
 
 @dataclass(eq=False)
@@ -182,7 +142,7 @@ def build_frame(
     """The telemetry frame of one record row (sim.layout.REC_FIELDS): what the websocket
     sends and the 3D view draws. Angles in radians, distances in metres."""
     r = row.tolist()
-    g, c = L.R_GAIN0, L.R_CUBIC0
+    c = L.R_CUBIC0
     rule = int(r[L.R_RULE])
     return {
         "type": "frame",
@@ -195,14 +155,7 @@ def build_frame(
         "e_l": r[L.R_EL],
         "e_a": r[L.R_EA],
         "rule": {"index": rule, "name": rule_names[rule] if 0 <= rule < len(rule_names) else ""},
-        "gains": {
-            "kp_a": r[g],
-            "ki_a": r[g + 1],
-            "kd_a": r[g + 2],
-            "kp_l": r[g + 3],
-            "ki_l": r[g + 4],
-            "kd_l": r[g + 5],
-        },
+        "gains": dict(zip(GAIN_NAMES, r[L.R_GAIN0 : L.R_GAIN0 + 6], strict=True)),
         "smooth_weight": r[L.R_SHARE],
         "cubic": {"linear": r[c : c + 4], "angular": r[c + 4 : c + 8]},
         "u": {
@@ -294,8 +247,10 @@ class SessionManager:
             target = hold(*held, name=target.name)
         try:
             case = build_case(opts.to_run_spec(), kb.table, target)
-        except (ValueError, ScenarioError) as exc:
-            raise BadSetting([f"{_option_named_in(str(exc))}: {exc}"]) from None
+        except ParameterError as exc:  # names the run option (sim.params)
+            raise BadSetting([str(exc)]) from None
+        except ScenarioError as exc:
+            raise BadSetting([f"scenario: {exc}"]) from None
         if opts.duration_s is None:
             case = replace(case, duration_s=math.inf)
         return case

@@ -207,9 +207,9 @@ class _Bar:
 
 
 def run_command(args: argparse.Namespace) -> int:
-    from app.cli import CliError, _run_options
+    from app.flags import CliError, run_options
 
-    options = _run_options(args, scenario="rear", controller="expert-smooth", seed=0)
+    options = run_options(args, scenario="rear", controller="expert-smooth", seed=0)
     try:
         base = options.to_run_spec()
     except ValueError as exc:
@@ -228,7 +228,7 @@ def run_command(args: argparse.Namespace) -> int:
 
 
 def _tune_from(args: argparse.Namespace, spec: TuneSpec, source: Source) -> int:
-    from app.cli import CliError
+    from app.flags import CliError
 
     if spec.controller == "pid" and not args.out and not args.report:
         raise CliError(

@@ -1,0 +1,264 @@
+"""Runs, comparisons and sweeps: the work beneath both shells. The command line (`app.cli`)
+and the REST routers (`app.api.compare`) call these with validated `RunOptions`, a compiled
+rule table and a target, so `expertpid compare --json` and `POST /api/compare` compute their
+metrics by one code path.
+
+Refusals are the simulation's own: `ParameterError` (its field is the run option's name),
+`ScenarioError` (a recorded trajectory); each shell words them its way (a flag, a field).
+Memory does not grow with a run's duration: metrics are kept online, records are streamed.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+from pydantic import ValidationError
+
+from app.options import RunOptions, check_periods
+from app.sweep import direction
+from kb.document import FileRefused, read_regular_file
+from kb.problems import problems
+from sim import layout as L
+from sim.controllers import CONTROLLER_NAMES
+from sim.engine import Batch, Case
+from sim.expert import RuleTable
+from sim.params import ParameterError
+from sim.scenarios import build_case
+from sim.target import BUILTIN, ScenarioError, TargetSpec, parse_trajectory_csv, resolve
+
+__all__ = [
+    "MAX_CSV_FILE_BYTES",
+    "MAX_SWEEP_VALUES",
+    "TRACE_CHUNK",
+    "Comparison",
+    "case_for",
+    "compare",
+    "comparison_cases",
+    "file_target",
+    "json_metrics",
+    "run",
+    "sweep",
+    "sweep_values",
+    "text_target",
+    "trajectories",
+]
+
+MAX_CSV_FILE_BYTES = 128 << 20
+"""A recorded trajectory file larger than this is refused unread (2,000,000 rows of 64 bytes)."""
+MAX_SWEEP_VALUES = 20
+"""Values of one axis of a sweep's grid."""
+TRACE_CHUNK = 2000
+"""Control periods recorded and handed on at a time: a trace's memory does not grow with it."""
+
+
+# --- scenarios ------------------------------------------------------------------------------
+
+
+def file_target(scenario: str, seed: int) -> TargetSpec:
+    """A built-in scenario, or a recorded trajectory read from a file (a regular file within
+    MAX_CSV_FILE_BYTES, UTF-8) and parsed by sim.target; ScenarioError naming the file."""
+    if scenario in BUILTIN or not (scenario.lower().endswith(".csv") or os.path.lexists(scenario)):
+        return resolve(scenario, seed)
+    try:
+        raw = read_regular_file(scenario, MAX_CSV_FILE_BYTES)
+    except FileRefused as exc:
+        raise ScenarioError(f"{scenario}: {exc}") from None
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError:
+        raise ScenarioError(f"{scenario}: not a CSV file (not UTF-8 text)") from None
+    return parse_trajectory_csv(text, scenario)  # (CR, LF or CRLF line endings)
+
+
+def text_target(options: RunOptions, csv_text: str | None) -> TargetSpec:
+    """A built-in scenario, or a recorded trajectory sent as text (named as the options'
+    scenario when that ends in .csv); ParameterError for a scenario that is neither."""
+    if csv_text is not None:
+        name = options.scenario if options.scenario.endswith(".csv") else "upload.csv"
+        return parse_trajectory_csv(csv_text.replace("\r\n", "\n"), name)
+    if options.scenario in BUILTIN:
+        return resolve(options.scenario, options.seed)
+    raise ParameterError(
+        "scenario",
+        f"{options.scenario[:64]!r} is not a built-in scenario ({', '.join(BUILTIN)}); send a "
+        "recording's text as scenario_csv",
+    )
+
+
+# --- cases ----------------------------------------------------------------------------------
+
+
+def case_for(options: RunOptions, table: RuleTable, target: TargetSpec,
+             controller: str | None = None) -> Case:  # fmt: skip
+    """The validated case of a run (another controller than the options' if named);
+    ParameterError naming the run option the engine refuses, or the duration of a recording
+    that is more work than one run may ask for (field scenario)."""
+    spec = options.to_run_spec()
+    if controller is not None:
+        spec = replace(spec, controller=controller)
+    case = build_case(spec, table, target)
+    try:
+        check_periods(case.duration_s, case.dt_s)
+    except ParameterError as exc:
+        if options.duration_s is not None:
+            raise
+        raise ParameterError("scenario", f"{target.name}'s duration: {exc.message}") from None
+    return case
+
+
+def comparison_cases(options: RunOptions, table: RuleTable, target: TargetSpec) -> list[Case]:
+    """The three controllers' cases of one comparison, in CONTROLLER_NAMES' order."""
+    return [case_for(options, table, target, name) for name in CONTROLLER_NAMES]
+
+
+# --- results --------------------------------------------------------------------------------
+
+
+def _finite(metrics: dict[str, Any], prefix: str = "") -> tuple[dict[str, Any], list[str]]:
+    """The metrics with every NaN or infinity as null, and the names of those."""
+    clean: dict[str, Any] = {}
+    bad: list[str] = []
+    for key, value in metrics.items():
+        if isinstance(value, dict):
+            clean[key], sub = _finite(value, f"{prefix}{key}.")
+            bad += sub
+        elif isinstance(value, float) and not math.isfinite(value):
+            clean[key] = None
+            bad.append(prefix + key)
+        else:
+            clean[key] = value
+    return clean, bad
+
+
+def json_metrics(metrics: dict[str, Any], label: str) -> tuple[dict[str, Any], str | None]:
+    """Metrics fit for JSON; when the run diverged, a `diverged` member and reason name what."""
+    clean, bad = _finite(metrics)
+    if not bad:
+        return clean, None
+    reason = f"{label} diverged: {', '.join(bad)} not finite"
+    return {**clean, "diverged": reason}, reason
+
+
+# --- the work -------------------------------------------------------------------------------
+
+
+def run(case: Case, on_rows: Callable[[np.ndarray], None] | None = None) -> Batch:
+    """Run one case to its end (a batch of one) and return the batch (its metrics:
+    `.metrics()[0]`). With on_rows, the records (columns sim.layout.REC_FIELDS) are handed
+    on TRACE_CHUNK control periods at a time as the run goes."""
+    batch = Batch([case], parallel=False)
+    if on_rows is None:
+        batch.run()  # the metrics are kept online: memory does not grow with the duration
+        return batch
+    while not batch.done(0):  # each call stops at the case's end
+        rec = batch.advance(TRACE_CHUNK, record=True)
+        assert rec is not None
+        on_rows(rec[0])
+    return batch
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """`expertpid compare`: each controller's metrics (JSON-ready, keyed by name), the
+    divergence messages, and the cases run."""
+
+    metrics: dict[str, dict[str, Any]]
+    diverged: list[str]
+    cases: list[Case]
+
+
+def compare(options: RunOptions, table: RuleTable, target: TargetSpec) -> Comparison:
+    """The three controllers on one scenario, in one batch (Table 2 of the paper)."""
+    cases = comparison_cases(options, table, target)
+    results: dict[str, dict[str, Any]] = {}
+    diverged = []
+    for name, m in zip(CONTROLLER_NAMES, Batch(cases).run(), strict=True):
+        results[name], reason = json_metrics(m.to_dict(), name)
+        if reason:
+            diverged.append(reason)
+    return Comparison(results, diverged, cases)
+
+
+def sweep_values(values: Any, field: str, what: str) -> list[float]:
+    """One axis of a sweep's grid: a list of 1 to MAX_SWEEP_VALUES values of the run option
+    `field`, each within its bounds; ParameterError(what, ...) naming the first bad one
+    (`what[i]`)."""
+    if not isinstance(values, list) or not 1 <= len(values) <= MAX_SWEEP_VALUES:
+        n = f"got {len(values)}" if isinstance(values, list) else "not a list"
+        raise ParameterError(what, f"1 to {MAX_SWEEP_VALUES} values ({n})")
+    out = []
+    for i, v in enumerate(values):
+        try:
+            RunOptions.model_validate({field: v})
+        except ValidationError as exc:
+            reason = problems(exc)[0].partition(": ")[2]
+            shown = f"{v:g}" if isinstance(v, float) else repr(v)[:40]
+            raise ParameterError(f"{what}[{i}]", f"{shown} {reason}") from None
+        out.append(float(v))
+    return out
+
+
+def sweep(options: RunOptions, table: RuleTable, target: TargetSpec, scales: list[float],
+          speeds: list[float], max_periods: int | None = None) -> list[dict[str, Any]]:  # fmt: skip
+    """Does the paper's direction hold (app.sweep.direction), over a grid of the command
+    scale and the speed limit? One batch runs the three controllers at every grid point. A
+    bad option is refused before the grid runs; with max_periods, so is a grid of more
+    control periods than that (ParameterError naming scales)."""
+    cases = comparison_cases(options, table, target)
+    work = len(scales) * len(speeds) * sum(int(c.n_steps or 0) for c in cases)
+    if max_periods is not None and work > max_periods:
+        raise ParameterError(
+            "scales",
+            f"{len(scales)} x {len(speeds)} speeds x 3 controllers of {cases[0].n_steps} "
+            f"control periods is {work:,}; at most {max_periods:,} (fewer values, or a "
+            "shorter duration_s)",
+        )
+    grid = [(k, v) for k in scales for v in speeds]
+    grid_cases = []
+    for k, v in grid:
+        vehicle = replace(cases[0].vehicle, command_scale=k, speed_max_m_s=v)
+        grid_cases += [replace(c, vehicle=vehicle) for c in cases]
+    metrics = Batch(grid_cases).run()
+    out = []
+    for g, (k, v) in enumerate(grid):
+        m = {n: metrics[3 * g + i].to_dict() for i, n in enumerate(CONTROLLER_NAMES)}
+        out.append({"command_scale": k, "speed_max_m_s": v, "holds": direction(m),
+                    "metrics": m})  # fmt: skip
+    return out
+
+
+def trajectories(cases: list[Case], points: int, max_periods: int) -> dict[str, Any]:
+    """The runs again, recorded, as x-y polylines of at most `points` points each (and the
+    reference point the UGV follows, from the first run); {} for no points or runs longer
+    than max_periods (recording them would double the work)."""
+    total = max(int(c.n_steps or 0) for c in cases)
+    if points <= 0 or total > max_periods:
+        return {}
+    batch = Batch(cases)
+    every = max(1, math.ceil(total / points))
+    xs: list[list[np.ndarray]] = [[] for _ in cases]
+    ref: list[np.ndarray] = []
+    done = 0
+    while done < total:
+        n = min(2000 * every, total - done)
+        rec = batch.advance(np.full(len(cases), n), record=True)
+        assert rec is not None
+        keep = np.arange((-done) % every, n, every)
+        for i in range(len(cases)):
+            xs[i].append(rec[i, keep][:, [L.R_X, L.R_Y]])
+        ref.append(rec[0, keep][:, [L.R_TX, L.R_TY]])
+        done += n
+
+    def polyline(parts: list[np.ndarray]) -> dict[str, list[float | None]]:
+        a = np.concatenate(parts) if parts else np.empty((0, 2))
+        clean = [[float(v) if math.isfinite(v) else None for v in col] for col in a.T]
+        return {"x": clean[0], "y": clean[1]}
+
+    out = {name: polyline(xs[i]) for i, name in enumerate(CONTROLLER_NAMES)}
+    out["reference"] = polyline(ref)
+    return out
