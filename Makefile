@@ -2,7 +2,7 @@
 VENV ?= .venv
 PY := $(VENV)/bin/python
 
-.PHONY: run test lint bench
+.PHONY: run test test-fast lint bench
 $(VENV)/.installed: pyproject.toml
 	python3 -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
@@ -15,6 +15,11 @@ run: $(VENV)/.installed
 # pytest exits 5 when it collects no test: that is a failure of the suite, reported as such.
 test: $(VENV)/.installed
 	$(PY) -m pytest
+
+# The everyday subset: everything not marked slow (browsers, servers in processes, the
+# live sockets' timers, Docker, the fuzzer), stopping at the first failure. Not what CI runs.
+test-fast: $(VENV)/.installed
+	$(PY) -m pytest -m "not slow" -x -q
 
 lint: $(VENV)/.installed
 	$(VENV)/bin/ruff check .
