@@ -67,6 +67,10 @@ def problem_response(
 ) -> JSONResponse:
     # Every line is cut to a few hundred characters: an answer never echoes a large input.
     problems = [cut(p) for p in problems] or ["(request): rejected"]
+    if status >= 500:
+        # The server is in a state it did not plan for: the client reconnects rather than
+        # sending its next request on this connection (keep-alive ends here).
+        headers = {**(headers or {}), "Connection": "close"}
     return StrictJSONResponse(
         {"detail": "; ".join(problems), "problems": problems}, status_code=status, headers=headers
     )
@@ -174,6 +178,11 @@ def install_error_handlers(app: FastAPI) -> None:
     async def _parameter(_request: Request, exc: ParameterError) -> JSONResponse:
         # The engine refused a run option: its field is the option's name (sim.params).
         return problem_response(422, [cut(str(exc))])
+
+    @app.exception_handler(Exception)
+    async def _unexpected(_request: Request, exc: Exception) -> JSONResponse:
+        # A bug (uvicorn logs the traceback): a 500 that says so, closing the connection.
+        return problem_response(500, ["(server): an unexpected error, logged on the server"])
 
     @app.exception_handler(StoreError)
     async def _store(_request: Request, exc: StoreError) -> JSONResponse:

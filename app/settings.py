@@ -18,7 +18,11 @@ EXERCISES_DIR = Path(__file__).resolve().parent.parent / "exercises"
 
 
 class Settings(BaseSettings):
-    model_config = SettingsConfigDict(env_prefix=ENV_PREFIX, env_file=".env", extra="ignore")
+    # Every number is finite and bounded on both sides: a setting out of range (inf, nan,
+    # 1e300) is refused when the server starts, naming the variable, never met later.
+    model_config = SettingsConfigDict(
+        env_prefix=ENV_PREFIX, env_file=".env", extra="ignore", allow_inf_nan=False
+    )
 
     host: str = Field("127.0.0.1", description="interface `expertpid serve` binds")
     port: int = Field(8000, ge=0, le=65535, description="port (0: any free port)")
@@ -31,7 +35,7 @@ class Settings(BaseSettings):
         "postgresql://user@host/db); default: SQLite file data_dir/expertpid.db",
     )
     max_body_bytes: int = Field(
-        1_048_576, ge=1024, description="largest request body accepted (413 above it)"
+        1_048_576, ge=1024, le=1 << 30, description="largest request body accepted (413 above it)"
     )
     header_timeout_s: float = Field(
         10.0,
@@ -62,7 +66,7 @@ class Settings(BaseSettings):
         "threads; the event loop never does it)",
     )
     db_busy_timeout_s: float = Field(
-        10.0, gt=0, description="how long a write waits for another writer's lock (SQLite)"
+        10.0, gt=0, le=3600, description="how long a write waits for another writer's lock (SQLite)"
     )
     tune_max_jobs: int = Field(
         1, ge=1, le=64, description="tuning jobs running at once (POST /api/tune; one per client)"
@@ -71,7 +75,10 @@ class Settings(BaseSettings):
         5_000, ge=2, le=1_000_000, description="largest budget of a tuning job, in evaluations"
     )
     tune_max_robot_steps: float = Field(
-        1e8, gt=0, description="largest work of a tuning job: budget x cases x control periods"
+        1e8,
+        gt=0,
+        le=1e13,
+        description="largest work of a tuning job: budget x cases x control periods",
     )
     log_level: Literal["critical", "error", "warning", "info", "debug", "trace"] = Field(
         "info", description="uvicorn's log level"
@@ -92,13 +99,14 @@ class Settings(BaseSettings):
     session_idle_s: float = Field(
         600.0,
         gt=0,
+        le=7 * 86400,
         description="a session without requests and without watchers for this long is removed",
     )
     telemetry_hz: float = Field(
         30.0, gt=0, le=200, description="telemetry frames per second to each client"
     )
     telemetry_stall_s: float = Field(
-        5.0, gt=0, description="a client that takes no frame for this long is disconnected"
+        5.0, gt=0, le=3600, description="a client that takes no frame for this long is disconnected"
     )
     max_clients_per_session: int = Field(
         16, ge=1, le=1000, description="telemetry websockets per session"
@@ -120,16 +128,19 @@ class Settings(BaseSettings):
         "", description="path prefix under which a reverse proxy serves the app (e.g. /lab)"
     )
     session_rate_per_min: float = Field(
-        120.0, gt=0, description="sessions one client address may create per minute"
+        120.0, gt=0, le=1e6, description="sessions one client address may create per minute"
     )
     session_burst: int = Field(
-        120, ge=1, description="sessions one client address may create at once"
+        120, ge=1, le=1_000_000, description="sessions one client address may create at once"
     )
     check_rate_per_min: float = Field(
-        240.0, gt=0, description="exercise checks one client address may ask for per minute"
+        240.0, gt=0, le=1e6, description="exercise checks one client address may ask for per minute"
     )
     check_burst: int = Field(
-        120, ge=1, description="exercise checks one client address may ask for at once"
+        120,
+        ge=1,
+        le=1_000_000,
+        description="exercise checks one client address may ask for at once",
     )
     check_threads: int = Field(
         2, ge=1, le=64, description="exercise checks run at once (worker threads)"

@@ -63,7 +63,10 @@ class Weights:
                 raise ValueError(f"{name}: weight must be a number (got {w!r})")
             if not math.isfinite(w) or w < 0.0:
                 raise ValueError(f"{name}: weight must be a finite number >= 0 (got {w!r})")
-        if sum(asdict(self).values()) <= 0.0:
+        total = sum(asdict(self).values())
+        if not math.isfinite(total):  # each finite, yet the score would be inf or nan
+            raise ValueError(f"the weights' sum must be finite (got {total!r})")
+        if total <= 0.0:
             raise ValueError("at least one weight must be > 0")
 
     def array(self) -> np.ndarray:
