@@ -51,16 +51,45 @@ def test_a_long_tick_skips_the_deadlines_it_missed_instead_of_bursting() -> None
 
 
 def test_a_tick_that_starts_late_is_counted() -> None:
+    """The loop is woken late (the scheduler oversleeps, as a loaded machine does): a tick
+    that starts more than a quarter period after its deadline is counted late, and the count
+    is the number of ticks whose start, read by the tick itself, is that late."""
+    clock = FakeClock()
+    extra = {2: 0.008, 5: 0.012, 6: 0.002, 8: 0.019}  # oversleep of the sleep before tick k
+    started: list[float] = []
+    sleeps = 0
+
+    def sleep(seconds: float) -> None:
+        nonlocal sleeps
+        sleeps += 1  # the n-th sleep comes before tick n (tick 0 starts at once)
+        clock.sleep(seconds + extra.get(sleeps, 0.0))
+
+    def tick(k: int) -> None:
+        started.append(clock())
+        clock.advance(0.001)
+
+    loop = TickLoop(PERIOD, tick, clock=clock, sleep=sleep)
+    loop.run(max_ticks=10)
+    t0 = started[0]
+    lateness = [t - (t0 + k * PERIOD) for k, t in enumerate(started)]
+    expected = sum(1 for late in lateness if late > PERIOD / 4)
+    assert expected == 3  # 8, 12 and 19 ms; 2 ms is within a quarter period (5 ms)
+    stats = loop.stats()
+    assert stats.late == expected and loop.late == expected and stats.missed == 0
+    assert stats.lateness_ms["max"] == pytest.approx(max(lateness) * 1e3)
+
+
+def test_a_tick_that_runs_long_but_ends_before_the_next_deadline_makes_no_tick_late() -> None:
     clock = FakeClock()
 
     def tick(k: int) -> None:
         if k == 1:
-            clock.advance(0.015)  # tick 2 starts 10 ms late (over a quarter period)
+            clock.advance(0.015)  # 15 ms < 20 ms: tick 2 still starts on its deadline
 
     loop = TickLoop(PERIOD, tick, clock=clock, sleep=clock.sleep)
     loop.run(max_ticks=3)
     stats = loop.stats()
-    assert stats.late == 0 and stats.missed == 0  # 15 ms < 20 ms: still before deadline 2
+    assert stats.late == 0 and stats.missed == 0
     clock2 = FakeClock()
 
     def slow(k: int) -> None:
