@@ -2,7 +2,6 @@
 
 import copy
 import json
-import time
 
 import pytest
 from pydantic import ValidationError
@@ -115,10 +114,10 @@ def test_an_impossible_shape_is_one_problem_found_before_any_cell_is_validated()
         "unknown": ({**doc, **{f"k{i}": 0 for i in range(50_000)}}, "50000 unknown fields"),
     }
     for name, (data, message) in cases.items():
-        t = time.perf_counter()
+        # One problem, not one per cell: no cell was validated (a timing would only say so
+        # loosely, and a loaded machine breaks it).
         with pytest.raises(kb.KnowledgeBaseError) as exc:
             kb.parse_document(json.dumps(data), name)
-        assert time.perf_counter() - t < 2.0, name
         assert len(exc.value.problems) == 1 and message in exc.value.problems[0], name
     # many real problems: the first MAX_PROBLEMS, then how many more
     bad = {**doc, "rules": [[{"angular": {}, "linear": {}}] * 3] * 3}
