@@ -20,9 +20,9 @@ Websockets have their own bound, `max_websockets` (503 above it), and a share pe
 `websockets_per_client` (429 above it), the client being `client_key(scope)`; so one
 client's websockets cannot lock out other clients' HTTP or websockets.
 
-This extends uvicorn's H11Protocol through names it does not publish (`UVICORN_NAMES`);
-`missing_uvicorn_names()` says which of them an installed uvicorn lacks (a test checks it,
-and pyproject.toml bounds uvicorn to the versions tested).
+This extends uvicorn's H11Protocol through names it does not publish;
+tests/test_protocol_names.py says which of them an installed uvicorn lacks, and
+pyproject.toml bounds uvicorn to the versions tested.
 """
 
 from __future__ import annotations
@@ -35,53 +35,13 @@ from collections import Counter
 from typing import Any
 
 import h11
-from uvicorn.protocols.http.h11_impl import H11Protocol, RequestResponseCycle
+from uvicorn.protocols.http.h11_impl import H11Protocol
 
 log = logging.getLogger("uvicorn.error")  # uvicorn configures its handler and level
 
 LINGER_S = 1.0
 _WAITING = "headers"
 _BODY = "body"
-
-
-UVICORN_NAMES: dict[str, tuple[str, ...]] = {
-    "H11Protocol": ("connections", "conn", "cycle", "scope", "transport", "loop",
-                    "ws_protocol_class", "client", "data_received", "connection_made",
-                    "connection_lost", "on_response_complete", "handle_websocket_upgrade"),
-    "RequestResponseCycle": ("response_started", "response_complete", "disconnected",
-                             "message_event"),
-    "h11.Connection": ("their_state", "trailing_data"),
-}  # fmt: skip
-"""What this module uses of uvicorn's HTTP protocol that uvicorn does not document."""
-
-
-def missing_uvicorn_names() -> list[str]:
-    """The names of UVICORN_NAMES the installed uvicorn lacks ('Class.name'); [] when all
-    are there. Instance attributes are read from instances made as uvicorn makes them."""
-    import uvicorn
-    from uvicorn.server import ServerState
-
-    loop = asyncio.new_event_loop()
-    try:
-        config = uvicorn.Config(app=_no_app, ws="websockets-sansio")
-        config.load()
-        proto = H11Protocol(config, ServerState(), {}, _loop=loop)
-        cycle = RequestResponseCycle(
-            scope={}, conn=proto.conn, transport=None, flow=None, logger=log,  # type: ignore[arg-type,typeddict-item]
-            access_logger=log, access_log=False, default_headers=[],
-            message_event=asyncio.Event(), on_response=lambda: None,
-        )  # fmt: skip
-    except Exception as exc:  # a signature changed: say which, in one line
-        return [f"H11Protocol / RequestResponseCycle as uvicorn makes them: {exc}"]
-    finally:
-        loop.close()
-    objects = {"H11Protocol": proto, "RequestResponseCycle": cycle, "h11.Connection": proto.conn}
-    return [f"{cls}.{name}" for cls, names in UVICORN_NAMES.items() for name in names
-            if not hasattr(objects[cls], name)]  # fmt: skip
-
-
-async def _no_app(scope: Any, receive: Any, send: Any) -> None:
-    return None
 
 
 def client_key(scope: dict[str, Any]) -> str:

@@ -50,6 +50,58 @@ def test_a_long_tick_skips_the_deadlines_it_missed_instead_of_bursting() -> None
     assert loop.missed == 2
 
 
+def test_a_tick_that_starts_late_is_counted() -> None:
+    """The loop is woken late (the scheduler oversleeps, as a loaded machine does): a tick
+    that starts more than a quarter period after its deadline is counted late, and the count
+    is the number of ticks whose start, read by the tick itself, is that late."""
+    clock = FakeClock()
+    extra = {2: 0.008, 5: 0.012, 6: 0.002, 8: 0.019}  # oversleep of the sleep before tick k
+    started: list[float] = []
+    sleeps = 0
+
+    def sleep(seconds: float) -> None:
+        nonlocal sleeps
+        sleeps += 1  # the n-th sleep comes before tick n (tick 0 starts at once)
+        clock.sleep(seconds + extra.get(sleeps, 0.0))
+
+    def tick(k: int) -> None:
+        started.append(clock())
+        clock.advance(0.001)
+
+    loop = TickLoop(PERIOD, tick, clock=clock, sleep=sleep)
+    loop.run(max_ticks=10)
+    t0 = started[0]
+    lateness = [t - (t0 + k * PERIOD) for k, t in enumerate(started)]
+    expected = sum(1 for late in lateness if late > PERIOD / 4)
+    assert expected == 3  # 8, 12 and 19 ms; 2 ms is within a quarter period (5 ms)
+    stats = loop.stats()
+    assert stats.late == expected and loop.late == expected and stats.missed == 0
+    assert stats.lateness_ms["max"] == pytest.approx(max(lateness) * 1e3)
+
+
+def test_a_tick_that_runs_long_but_ends_before_the_next_deadline_makes_no_tick_late() -> None:
+    clock = FakeClock()
+
+    def tick(k: int) -> None:
+        if k == 1:
+            clock.advance(0.015)  # 15 ms < 20 ms: tick 2 still starts on its deadline
+
+    loop = TickLoop(PERIOD, tick, clock=clock, sleep=clock.sleep)
+    loop.run(max_ticks=3)
+    stats = loop.stats()
+    assert stats.late == 0 and stats.missed == 0
+    clock2 = FakeClock()
+
+    def slow(k: int) -> None:
+        if k == 1:
+            clock2.advance(0.025)
+
+    loop2 = TickLoop(PERIOD, slow, clock=clock2, sleep=clock2.sleep)
+    loop2.run(max_ticks=3)
+    assert loop2.missed == 1  # deadline 2 skipped, tick 3 on time
+    assert loop2.stats().lateness_ms["max"] == pytest.approx(0.0, abs=1e-6)
+
+
 class OversleepingClock(FakeClock):
     """A fake clock whose sleep overshoots by extra[n] on its n-th call (the OS waking the
     loop late)."""
@@ -62,39 +114,24 @@ class OversleepingClock(FakeClock):
         super().sleep(seconds + self.extra.get(len(self.sleeps), 0.0))
 
 
-def test_a_tick_that_starts_late_is_counted() -> None:
-    # Tick 3 is woken 10 ms late (over a quarter period), tick 6 only 3 ms late.
-    clock = OversleepingClock({2: 0.010, 5: 0.003})
-    started: list[float] = []
-    loop = TickLoop(PERIOD, lambda k: started.append(clock()), clock=clock, sleep=clock.sleep)
-    loop.run(max_ticks=10)
-    t0 = started[0]
-    lateness = [s - (t0 + k * PERIOD) for k, s in enumerate(started)]
-    assert lateness[3] == pytest.approx(0.010) and lateness[6] == pytest.approx(0.003)
-    stats = loop.stats()
-    assert stats.late == 1 and stats.missed == 0  # 3 ms is within a quarter period (5 ms)
-    assert stats.lateness_ms["max"] == pytest.approx(10.0)
-    assert stats.window_late == 1  # the window (all kept ticks) holds it
-    # The late tick was tick 3, 0.14 s before the last deadline: a shorter window has it not.
-    assert loop.stats(window_s=0.1).window_late == 0
-    assert loop.stats(window_s=0.15).window_late == 1
-
-
-def test_a_tick_that_ends_after_the_next_deadline_is_missed_not_late() -> None:
-    clock = FakeClock()
+def test_the_window_counts_only_the_ticks_within_it() -> None:
+    # Tick 3 is woken 10 ms late (over a quarter period); tick 6 runs 25 ms, past deadline 7.
+    clock = OversleepingClock({2: 0.010})
 
     def tick(k: int) -> None:
-        if k == 1:
-            clock.advance(0.015)  # ends 5 ms before deadline 2: tick 2 starts on time
-        if k == 4:
-            clock.advance(0.025)  # ends after deadline 5: it is skipped, tick 6 on time
+        if k == 6:
+            clock.advance(0.025)
 
     loop = TickLoop(PERIOD, tick, clock=clock, sleep=clock.sleep)
-    loop.run(max_ticks=8)
+    loop.run(max_ticks=10)
     stats = loop.stats()
-    assert stats.late == 0 and stats.missed == 1 and stats.window_missed == 1
-    assert stats.lateness_ms["max"] == pytest.approx(0.0, abs=1e-6)
-    assert stats.duration_ms["max"] == pytest.approx(25.0)
+    assert stats.window_late == 1 and stats.window_missed == 1  # all kept ticks
+    # Deadlines: tick k at k x 20 ms (tick 7 skipped, so the 10 ticks end at deadline 10).
+    # Tick 3 is 0.14 s before the last one, tick 6 0.08 s: shorter windows lose them.
+    assert loop.stats(window_s=0.15).window_late == 1
+    assert loop.stats(window_s=0.1).window_late == 0
+    assert loop.stats(window_s=0.1).window_missed == 1
+    assert loop.stats(window_s=0.05).window_missed == 0
 
 
 def test_a_failing_tick_is_counted_and_the_loop_goes_on() -> None:
@@ -108,7 +145,7 @@ def test_a_failing_tick_is_counted_and_the_loop_goes_on() -> None:
 
     loop = TickLoop(PERIOD, tick, clock=clock, sleep=clock.sleep)
     loop.run(max_ticks=5)
-    assert seen == [0, 1, 2, 3, 4] and loop.errors == 1 and loop.stats().window_errors == 1
+    assert seen == [0, 1, 2, 3, 4] and loop.errors == 1
 
 
 def test_the_thread_starts_and_stops() -> None:

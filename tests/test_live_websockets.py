@@ -1,7 +1,7 @@
 """Websockets that stay open, against a real server configured as `expertpid serve` runs it:
 a telemetry socket and a 3D-view socket held past every timer of the server, each 10 s
 carrying its frames; 1,000 websockets from one client leave other clients' HTTP and
-websockets working; the guard's use of uvicorn's undocumented names is checked."""
+websockets working."""
 
 from __future__ import annotations
 
@@ -15,27 +15,14 @@ from pathlib import Path
 
 import httpx
 import pytest
-import uvicorn
 from live_support import LiveServer, ServedProcess
 from test_view import SUBPROTOCOL, decode_window, send_message
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
-from app.protocol import UVICORN_NAMES, missing_uvicorn_names
-
 HOLD_S = 120.0
 WINDOW_S = 10.0
 SETTLE_S = 2.0  # frames are counted from this long after the sockets open
-
-
-def test_the_uvicorn_names_the_connection_guard_extends_are_there() -> None:
-    missing = missing_uvicorn_names()
-    assert not missing, (
-        f"uvicorn {uvicorn.__version__} lacks {', '.join(missing)}, which app/protocol.py "
-        "extends (UVICORN_NAMES): keep uvicorn at the version pyproject.toml names, or adapt "
-        "the guard to this one"
-    )
-    assert "handle_websocket_upgrade" in UVICORN_NAMES["H11Protocol"]
 
 
 class Arrivals:

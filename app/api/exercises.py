@@ -7,20 +7,15 @@ from typing import Annotated, Any
 
 from anyio import CapacityLimiter, to_thread
 from fastapi import APIRouter, Path, Request
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from app.access import INSTRUCTOR_RESPONSES, InstructorOnly
-from app.api.deps import json_object, off_the_loop, strict_document, validation_problems
+from app.api.deps import Id, json_object, off_the_loop, strict_document, validated
 from app.errors import BODY_RESPONSES, COMMON_RESPONSES, ApiError, Problem
-from app.exercises import (
-    Exercise,
-    ResultsBook,
-    check,
-    compile_document,
-    forbidden_changes,
-)
-from app.live.sessions import KnowledgeBase, SessionManager, UnknownSession
+from app.exercises import Exercise, ResultsBook, check, forbidden_changes
+from app.live.sessions import SessionManager, UnknownSession
 from app.ratelimit import CHECK_RATE, RATE_RESPONSES
+from kb.compiled import KnowledgeBase, compile_document
 
 router = APIRouter(prefix="/api/exercises", tags=["exercises"], responses=COMMON_RESPONSES)
 
@@ -35,7 +30,7 @@ class CheckRequest(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    session_id: str | None = Field(None, pattern=r"^[A-Za-z0-9_-]{1,64}$")
+    session_id: Id | None = None
     document: dict[str, Any] | None = Field(None, description="a knowledge-base document")
     student: str | None = Field(
         None,
@@ -123,14 +118,7 @@ async def check_exercise(exercise_id: ExerciseId, request: Request) -> dict[str,
     (or the session id)."""
     ex = _exercise(request, exercise_id)
     raw = await request.body()
-
-    def parse() -> CheckRequest:
-        try:
-            return CheckRequest.model_validate(json_object(raw))
-        except ValidationError as exc:
-            raise ApiError(422, validation_problems(exc)) from None
-
-    body = await off_the_loop(request, parse)
+    body = await off_the_loop(request, lambda: validated(CheckRequest, json_object(raw)))
     kb: KnowledgeBase
     if body.session_id is not None:
         m: SessionManager = request.app.state.live

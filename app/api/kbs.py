@@ -14,15 +14,16 @@ from starlette.convertors import StringConvertor, register_url_convertor
 
 from app.access import INSTRUCTOR_RESPONSES, InstructorOnly
 from app.api.deps import (
+    ID_PATTERN,
     Precondition,
     Store,
+    check_read_only,
+    document_body,
     off_the_loop,
+    parse_json_body,
     quote_etag,
     strict_document,
 )
-from app.api.deps import check_read_only as _check_read_only
-from app.api.deps import document_from_body as _document_from_body
-from app.api.deps import parse_json_body as _parse_json_body
 from app.errors import (
     BODY_RESPONSES,
     COMMON_RESPONSES,
@@ -46,12 +47,11 @@ from app.schemas import (
     VersionSummary,
     table1_example,
 )
-from kb.document import (
-    KnowledgeBaseDocument,
-    dump_document,
-)
-from kb.store import DEFAULT_KB_ID, StoredKnowledgeBase, VersionInfo
-from sim.expert import infer, wrap_angle
+from kb.document import KnowledgeBaseDocument, dump_document
+from kb.store import DEFAULT_KB_ID, MAX_VERSION, StoredKnowledgeBase, VersionInfo
+from sim import params as P
+from sim.expert import MIN_ANGLE_BAND_RAD, MIN_DISTANCE_BAND_M, infer, wrap_angle
+from sim.params import ParameterError
 
 
 class KbIdSegment(StringConvertor):
@@ -67,23 +67,6 @@ register_url_convertor("kb_id", KbIdSegment())
 router = APIRouter(prefix="/api/kbs", tags=["knowledge bases"], responses=COMMON_RESPONSES)
 WRITE = [InstructorOnly]
 """Every write to the shared library: the instructor token when one is set (app.access)."""
-
-ID_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
-MAX_VERSION = 2**31 - 1
-MIN_DISTANCE_BAND_M = 1e-6
-"""Narrower smoothing bands are refused: their weight cubics (~1/width^3) overflow."""
-MIN_ANGLE_BAND_DEG = math.degrees(1e-6)
-
-
-def _band_parameter(message: str) -> str:
-    """Which query parameter a band-width error from inference is about."""
-    low = message.lower()
-    if "angle" in low and "distance" not in low:
-        return "angle_band_deg"
-    if "distance" in low and "angle" not in low:
-        return "distance_band_m"
-    return "distance_band_m, angle_band_deg"
-
 
 KbId = Annotated[
     str,
@@ -174,21 +157,6 @@ def _created(response: Response, request: Request, kb: StoredKnowledgeBase) -> K
     return _with_etag(response, kb)
 
 
-def _is_json(request: Request) -> bool:
-    media = request.headers.get("content-type", "").split(";")[0].strip().lower()
-    return media == "application/json" or (media.startswith("application/") and
-                                            media.endswith("+json"))  # fmt: skip
-
-
-async def document_body(
-    request: Request, kb_id: str | None = None, source: str = "body"
-) -> KnowledgeBaseDocument:
-    if not _is_json(request):
-        raise ApiError(422, ["(body): must be a JSON object (Content-Type: application/json)"])
-    raw = await request.body()
-    return await off_the_loop(request, lambda: _document_from_body(raw, kb_id, source))
-
-
 def merge_patch(target: Any, patch: Any) -> Any:
     """RFC 7386 JSON merge patch."""
     if not isinstance(patch, dict):
@@ -256,7 +224,7 @@ async def import_kb(store: Store, request: Request, response: Response) -> Knowl
     """The body is the file's bytes, exactly as `GET /api/kbs/{id}/export` wrote them or
     as the CLI's --kb reads them (any Content-Type). Creates a new knowledge base."""
     raw = await request.body()
-    doc = await off_the_loop(request, lambda: strict_document(_parse_json_body(raw), "import"))
+    doc = await off_the_loop(request, lambda: strict_document(parse_json_body(raw), "import"))
     kb = await to_thread.run_sync(lambda: store.create(doc, action="import"))
     return _created(response, request, kb)
 
@@ -351,10 +319,10 @@ async def patch_kb(
             ],
         )
     raw = await request.body()
-    patch = await off_the_loop(request, lambda: _parse_json_body(raw, merge=True))
+    patch = await off_the_loop(request, lambda: parse_json_body(raw, merge=True))
     if not isinstance(patch, dict):
         raise ApiError(422, ["(body): a merge patch of a knowledge base must be a JSON object"])
-    _check_read_only(patch, kb_id)
+    check_read_only(patch, kb_id)
     patch = {k: v for k, v in patch.items() if k not in READ_ONLY_FIELDS}
 
     def apply(current: KnowledgeBaseDocument) -> KnowledgeBaseDocument:
@@ -452,43 +420,35 @@ def infer_gains(
     distance_band_m: Annotated[
         float,
         Query(
-            ge=0.0,
+            ge=P.DISTANCE_BAND.low,
+            le=P.DISTANCE_BAND.high,
             allow_inf_nan=False,
-            description="smoothing band width on e_l, m: 0 (none) or at least 1e-6",
+            description=f"smoothing band width on e_l, m: 0 (none) or at least "
+            f"{MIN_DISTANCE_BAND_M:g}, at most {P.DISTANCE_BAND.high:g}",
         ),
     ] = 0.0,
     angle_band_deg: Annotated[
         float,
         Query(
-            ge=0.0,
+            ge=P.ANGLE_BAND.low,
+            le=P.ANGLE_BAND.high,
             allow_inf_nan=False,
-            description="smoothing band width on |e_a|, deg: 0 (none) or at least 5.73e-5 "
-            "(1e-6 rad)",
+            description=f"smoothing band width on |e_a|, deg: 0 (none) or at least "
+            f"{math.degrees(MIN_ANGLE_BAND_RAD):.3g} ({MIN_ANGLE_BAND_RAD:g} rad), at most "
+            f"{P.ANGLE_BAND.high:g}",
         ),
     ] = 0.0,
 ) -> InferenceResult:
     """e_a is wrapped to (-180, 180] as in the controller; the table reads |e_a|. With a
     band width > 0 the gains are the smoothed blend of SPEC §5 (error domain), and
     `smoothing` gives the matched rule's share and the weight cubics in force."""
-    for param, width, least, unit in (
-        ("distance_band_m", distance_band_m, MIN_DISTANCE_BAND_M, "m"),
-        ("angle_band_deg", angle_band_deg, MIN_ANGLE_BAND_DEG, "deg"),
-    ):
-        if 0.0 < width < least:
-            raise ApiError(
-                422,
-                [
-                    f"{param} (query parameter): a band narrower than {least:.3g} {unit} "
-                    "cannot be evaluated; use 0 for no smoothing"
-                ],
-            )
     kb = store.get(kb_id)
     table = kb.document.to_table()
     e_a_rad = math.radians(e_a_deg)
     try:
         result = infer(table, e_l, e_a_rad, distance_band_m, math.radians(angle_band_deg))
-    except (ValueError, ArithmeticError) as exc:
-        raise ApiError(422, [f"{_band_parameter(str(exc))} (query parameter): {exc}"]) from None
+    except ParameterError as exc:  # a band width that does not fit this table
+        raise ApiError(422, [f"{exc.field} (query parameter): {exc.message}"]) from None
     numbers = [*result.gains.values(), result.share, *result.distance_cubic, *result.angle_cubic]
     if not all(math.isfinite(v) for v in numbers):
         raise ApiError(

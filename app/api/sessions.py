@@ -18,15 +18,18 @@ from typing import Annotated, Any, TypeVar
 
 from fastapi import APIRouter, Depends, Query, Request, Response, WebSocket
 from fastapi.responses import StreamingResponse
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field
 
 from app.access import INSTRUCTOR_RESPONSES, InstructorOnly
 from app.api.deps import (
-    document_from_body,
+    Id,
+    VersionNumber,
+    draft_kb,
     json_object,
     off_the_loop,
     parse_json_body,
-    validation_problems,
+    stored_kb,
+    validated,
 )
 from app.errors import BODY_RESPONSES, COMMON_RESPONSES, ApiError, Problem, problem_response
 from app.live.cases import LiveSettings
@@ -35,24 +38,21 @@ from app.live.sessions import (
     MAX_RTF,
     MIN_RTF,
     BadSetting,
-    KnowledgeBase,
     QueueFull,
     SessionInfo,
     SessionLimit,
     SessionManager,
     UnknownSession,
-    content_hash,
     frame_text,
 )
 from app.live.telemetry import TelemetryHub
 from app.options import RunOptions
 from app.ratelimit import SESSION_RATE
 from app.version import PROJECT_VERSION
-from kb.document import KnowledgeBaseDocument, default_document
-from kb.store import DEFAULT_KB_ID, KnowledgeBaseStore, NotFound
+from kb.compiled import KnowledgeBase
+from sim.params import MAX_COORD_M
 from sim.target import ScenarioError, parse_trajectory_csv
 
-ID_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
 APPLY_TIMEOUT_S = 10.0
 """How long a request waits for the live loop to apply its change (503 beyond)."""
 T = TypeVar("T")
@@ -71,25 +71,25 @@ class SessionCreate(RunOptions):
     defaults), the knowledge base to run (default: the stored default, newest version) and
     the real-time factor."""
 
-    kb_id: str | None = Field(None, pattern=ID_PATTERN, description="a stored knowledge base")
-    kb_version: int | None = Field(
-        None, strict=True, ge=1, description="its version (default: the newest)"
-    )
+    kb_id: Id | None = Field(None, description="a stored knowledge base")
+    kb_version: VersionNumber | None = Field(None, description="its version (default: the newest)")
     real_time_factor: RealTimeFactor = Field(1.0, description="simulated s per wall s")
 
 
 class KnowledgeBaseRef(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    kb_id: str = Field(pattern=ID_PATTERN)
-    version: int | None = Field(None, strict=True, ge=1, description="default: the newest")
+    kb_id: Id
+    version: VersionNumber | None = Field(None, description="default: the newest")
 
 
 class UavPosition(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    x: float = Field(strict=True, allow_inf_nan=False, ge=-1e4, le=1e4, description="[m]")
-    y: float = Field(strict=True, allow_inf_nan=False, ge=-1e4, le=1e4, description="[m]")
+    x: float = Field(strict=True, allow_inf_nan=False, ge=-MAX_COORD_M, le=MAX_COORD_M,
+                     description="[m]")  # fmt: skip
+    y: float = Field(strict=True, allow_inf_nan=False, ge=-MAX_COORD_M, le=MAX_COORD_M,
+                     description="[m]")  # fmt: skip
 
 
 class RunLogInfo(BaseModel):
@@ -240,57 +240,8 @@ async def _answer(m: SessionManager, session_id: str, future: Future[Any]) -> Se
     return _read(m, session_id)
 
 
-# --- knowledge bases ----------------------------------------------------------------------
-
-
-def _compiled(doc: KnowledgeBaseDocument, **where: Any) -> KnowledgeBase:
-    return KnowledgeBase(
-        doc.to_table(), doc.name,
-        distance_thresholds_m=tuple(doc.distance_thresholds_m),
-        angle_thresholds_deg=tuple(doc.angle_thresholds_deg), **where,
-    )  # fmt: skip
-
-
-def stored_kb(
-    store: KnowledgeBaseStore, kb_id: str | None, version: int | None, field: str = "kb_id"
-) -> KnowledgeBase:
-    """A stored knowledge base (newest version unless one is named); without an id the
-    default one, or the bundled Table 1 if the default was deleted."""
-    if kb_id is None:
-        try:
-            kb = store.get(DEFAULT_KB_ID)
-        except NotFound:
-            doc = default_document()
-            return _compiled(doc, sha256=content_hash(doc.model_dump(mode="json")))
-        return _compiled(kb.document, kb_id=kb.id, version=kb.version)
-    try:
-        if version is None:
-            kb = store.get(kb_id)
-            return _compiled(kb.document, kb_id=kb.id, version=kb.version)
-        v = store.version(kb_id, version)
-    except NotFound:
-        what = f"{kb_id!r}" if version is None else f"{kb_id!r} version {version}"
-        raise ApiError(422, [f"{field}: no knowledge base {what}"]) from None
-    if v.document is None:
-        raise ApiError(422, [f"{field}: version {version} of {kb_id!r} is a deletion"])
-    return _compiled(v.document, kb_id=kb_id, version=version)
-
-
-def draft_kb(raw: bytes) -> KnowledgeBase:
-    """A draft document, parsed and validated as POST /api/kbs does it."""
-    doc = document_from_body(raw, None, "body")
-    return _compiled(doc, sha256=content_hash(doc.model_dump(mode="json")))
-
-
-def _problems(exc: ValidationError) -> list[str]:
-    return validation_problems(exc)
-
-
 def _options(data: dict[str, Any]) -> tuple[RunOptions, float, str | None, int | None]:
-    try:
-        body = SessionCreate.model_validate(data)
-    except ValidationError as exc:
-        raise ApiError(422, validation_problems(exc)) from None
+    body = validated(SessionCreate, data)
     opts = RunOptions.model_validate(body.model_dump(include=set(RunOptions.model_fields)))
     return opts, body.real_time_factor, body.kb_id, body.kb_version
 
@@ -477,7 +428,7 @@ KB_BODY: dict[str, Any] = {
         "application/json": {
             "schema": {
                 "oneOf": [
-                    {"$ref": "#/components/schemas/KnowledgeBaseRef"},
+                    KnowledgeBaseRef.model_json_schema(),
                     {"$ref": "#/components/schemas/KnowledgeBaseDocument"},
                 ]
             }
@@ -504,13 +455,10 @@ async def put_session_kb(session_id: str, m: Manager, request: Request) -> Sessi
         if not isinstance(data, dict):
             raise ApiError(422, ["(body): must be a JSON object"])
         if "kb_id" in data:
-            try:
-                ref = KnowledgeBaseRef.model_validate(data)
-            except ValidationError as exc:
-                raise ApiError(422, validation_problems(exc)) from None
+            ref = validated(KnowledgeBaseRef, data)
             kb = stored_kb(store, ref.kb_id, ref.version)
         else:
-            kb = draft_kb(raw)
+            kb = draft_kb(data)  # parsed once, validated (and compiled) once
         try:
             return m.change(session_id, lambda s: replace(s, kb=kb))
         except BadSetting as exc:
@@ -572,10 +520,7 @@ async def hold_uav(session_id: str, m: Manager, request: Request) -> SessionRead
     raw = await request.body()
 
     def work() -> Future[Any]:
-        try:
-            at = UavPosition.model_validate(json_object(raw))
-        except ValidationError as exc:
-            raise ApiError(422, validation_problems(exc)) from None
+        at = validated(UavPosition, json_object(raw))
         return m.hold_uav(session_id, at.x, at.y)
 
     return await _answer(m, session_id, await prepared(request, session_id, work))

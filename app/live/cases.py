@@ -1,4 +1,4 @@
-"""What a live session runs, as the registry keeps it (`LiveSettings`, `KnowledgeBase`), and the
+"""What a live session runs, as the registry keeps it (`LiveSettings`), and the
 one function that turns it into a `sim.engine.Case`: `build_live_case`. Building a case is work
 of a client's choosing (a trajectory, a table), so it runs in worker threads, never on the
 tick or the event loop; the tick only swaps the finished case into its slot.
@@ -6,32 +6,16 @@ tick or the event loop; the tick only swaps the finished case into its slot.
 
 from __future__ import annotations
 
-import hashlib
-import json
 import math
 from dataclasses import dataclass, replace
 from typing import Any
 
 from app.options import RunOptions
+from kb.compiled import KnowledgeBase, content_hash
 from sim.engine import Case
-from sim.expert import RuleTable
+from sim.params import ParameterError
 from sim.scenarios import build_case
 from sim.target import BUILTIN, ScenarioError, TargetSpec, hold, resolve
-
-ENGINE_NAMES = (
-    ("latency", "latency_s"), ("pose noise", "pose_noise_m"), ("pose_std", "pose_noise_m"),
-    ("yaw", "yaw_noise_deg"), ("floor", "floor_noise"), ("measurement_rate", "mocap_rate_hz"),
-    ("window", "window_s"), ("distance band", "distance_band_m"), ("angle band", "angle_band_deg"),
-    ("band", "distance_band_m"), ("arrival", "arrival_radius_m"), ("start", "start"),
-    ("offset", "offset"), ("duration", "duration_s"), ("gain", "pid_gains"),
-    ("tolerance", "tolerance_m"), ("steady", "steady_window_s"), ("seed", "seed"),
-)  # fmt: skip
-"""The option a message of the engine's validation is about (by a word in it)."""
-
-
-def _option_named_in(message: str) -> str:
-    low = message.lower()
-    return next((opt for word, opt in ENGINE_NAMES if word in low), "(settings)")
 
 
 class BadSetting(ValueError):
@@ -41,30 +25,6 @@ class BadSetting(ValueError):
         self.problems = problems
         self.status = status
         super().__init__("; ".join(problems))
-
-
-@dataclass(frozen=True)
-class KnowledgeBase:
-    """A knowledge base as a session runs it: its compiled table and where it came from
-    (a stored version, or a draft known by the hash of its content)."""
-
-    table: RuleTable
-    name: str
-    kb_id: str | None = None
-    version: int | None = None
-    sha256: str | None = None
-    distance_thresholds_m: tuple[float, ...] = ()
-    angle_thresholds_deg: tuple[float, ...] = ()
-
-    def provenance(self) -> dict[str, Any]:
-        return {"kb_id": self.kb_id, "version": self.version, "sha256": self.sha256,
-                "name": self.name}  # fmt: skip
-
-
-def content_hash(document: dict[str, Any]) -> str:
-    """sha256 of a document's canonical JSON (sorted keys, no spaces)."""
-    text = json.dumps(document, sort_keys=True, separators=(",", ":"), allow_nan=False)
-    return hashlib.sha256(text.encode()).hexdigest()
 
 
 @dataclass(frozen=True)
@@ -108,6 +68,11 @@ def build_live_case(settings: LiveSettings, dt_s: float) -> Case:
         if opts.duration_s is None:
             case = replace(case, duration_s=math.inf)
         case.validate()
-    except (ValueError, ScenarioError) as exc:
-        raise BadSetting([f"{_option_named_in(str(exc))}: {exc}"]) from None
+    except ParameterError as exc:  # names the run option (sim.params)
+        raise BadSetting([str(exc)]) from None
+    except ScenarioError as exc:
+        raise BadSetting([f"scenario: {exc}"]) from None
     return case
+
+
+__all__ = ["BadSetting", "KnowledgeBase", "LiveSettings", "build_live_case", "content_hash"]

@@ -14,7 +14,7 @@ import numpy as np
 from sim import layout as L
 from sim.controllers import ControllerSpec
 from sim.engine import Case
-from sim.expert import infer, wrap_angle
+from sim.expert import GAIN_NAMES, infer, wrap_angle
 from sim.metrics import METRIC_COLUMNS, finalize_array
 from sim.target import TGT_HOLD, TGT_TABLE
 
@@ -111,7 +111,7 @@ def build_frame(
     """The telemetry frame of one record row (sim.layout.REC_FIELDS): what the websocket
     sends and the 3D view draws. Angles in radians, distances in metres."""
     r = row.tolist()
-    g, c = L.R_GAIN0, L.R_CUBIC0
+    c = L.R_CUBIC0
     rule = int(r[L.R_RULE])
     return {
         "type": "frame",
@@ -124,14 +124,7 @@ def build_frame(
         "e_l": r[L.R_EL],
         "e_a": r[L.R_EA],
         "rule": {"index": rule, "name": rule_names[rule] if 0 <= rule < len(rule_names) else ""},
-        "gains": {
-            "kp_a": r[g],
-            "ki_a": r[g + 1],
-            "kd_a": r[g + 2],
-            "kp_l": r[g + 3],
-            "ki_l": r[g + 4],
-            "kd_l": r[g + 5],
-        },
+        "gains": dict(zip(GAIN_NAMES, r[L.R_GAIN0 : L.R_GAIN0 + 6], strict=True)),
         "smooth_weight": r[L.R_SHARE],
         "cubic": {"linear": r[c : c + 4], "angular": r[c + 4 : c + 8]},
         "u": {
