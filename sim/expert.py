@@ -12,9 +12,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
+
+from sim.pid import Channel
 
 GAIN_NAMES = ("kp_a", "ki_a", "kd_a", "kp_l", "ki_l", "kd_l")
 """Order of the six gains everywhere: angular (kp, ki, kd), then linear (kp, ki, kd)."""
@@ -87,6 +90,13 @@ class RuleTable:
             raise ValueError(f"rule table: every gain must be finite and in [0, {MAX_GAIN:g}]")
         if len(self.rule_names) != g.shape[0] * g.shape[1]:
             raise ValueError("rule table: one rule name per rule")
+
+    def arrays(self) -> RuleArrays:
+        """The table as the compiled code reads it."""
+        return RuleArrays(self.distance_thresholds_m, self.distance_above,
+                          len(self.distance_thresholds_m), self.angle_thresholds_rad,
+                          self.angle_above, len(self.angle_thresholds_rad),
+                          self.gains)  # fmt: skip
 
     @property
     def n_rows(self) -> int:
@@ -188,17 +198,24 @@ def _band(
     return lo, hi, s, a, b, c, d
 
 
+class RuleArrays(NamedTuple):
+    """A rule table as the compiled code reads it: a `RuleTable`'s arrays, or one table of the
+    kernel's padded pool with its counts of thresholds in use (n_distance, n_angle)."""
+
+    distance_thresholds: np.ndarray
+    distance_above: np.ndarray
+    n_distance: int
+    angle_thresholds: np.ndarray
+    angle_above: np.ndarray
+    n_angle: int
+    gains: np.ndarray
+
+
 @njit(cache=True, inline="always")
 def blend_gains(
     e_l: float,
     abs_e_a: float,
-    d_thr: np.ndarray,
-    d_above: np.ndarray,
-    n_d: int,
-    a_thr: np.ndarray,
-    a_above: np.ndarray,
-    n_a: int,
-    gains: np.ndarray,
+    rules: RuleArrays,
     half_l: float,
     half_a: float,
     gains_out: np.ndarray,
@@ -206,14 +223,18 @@ def blend_gains(
 ) -> tuple[int, float]:
     """Gains in force at (e_l, |e_a|), written to gains_out[0:6]; returns (rule, share).
 
-    gains: (rows, cols, 6) with rows = n_d + 1 and cols = n_a + 1 in use. The rule is the hard
-    match, which is also the dominant rule of a blend; share is its weight in the blend (1
-    outside every band). cubic_out[0:4] and [4:8] receive the weight cubics in force on the e_l
-    axis (metres) and the |e_a| axis (radians). With zero band widths the blend is exactly the
-    hard match's gains.
+    half_l, half_a: half band widths (0: no band). The rule is the hard match, which is also
+    the dominant rule of a blend; share is its weight in the blend (1 outside every band).
+    cubic_out[0:4] and [4:8] receive the weight cubics in force on the e_l axis (metres) and
+    the |e_a| axis (radians). With zero band widths the blend is exactly the hard match's gains.
     """
-    row = interval_index(e_l, d_thr, d_above, n_d)
-    col = interval_index(abs_e_a, a_thr, a_above, n_a)
+    n_d = rules.n_distance
+    n_a = rules.n_angle
+    d_thr = rules.distance_thresholds
+    a_thr = rules.angle_thresholds
+    gains = rules.gains
+    row = interval_index(e_l, d_thr, rules.distance_above, n_d)
+    col = interval_index(abs_e_a, a_thr, rules.angle_above, n_a)
     r0, r1, sr, cubic_out[0], cubic_out[1], cubic_out[2], cubic_out[3] = _band(
         e_l, d_thr, n_d, row, half_l
     )
@@ -237,66 +258,87 @@ def smoothstep(z: float) -> float:
     return z * z * (3.0 - 2.0 * z)
 
 
+class Transition(NamedTuple):
+    """A time-domain transition (SPEC §5, second reading): the offsets of the linear and the
+    angular output at its start (old rule's output minus new rule's) and its age [s]."""
+
+    offset_l: float
+    offset_a: float
+    age_s: float
+
+
+class OldGains(NamedTuple):
+    """The kp and kd of both channels in force at the previous period: at a switch, the old
+    rule's output now is kp e + i + kd d_f (its integral is the channel's own)."""
+
+    kp_l: float
+    kd_l: float
+    kp_a: float
+    kd_a: float
+
+
+@njit(cache=True, inline="always")
+def _offset(kp: float, kd: float, ch: Channel, carried: float) -> float:
+    """At a switch: the old rule's output now (with what is left of a running transition,
+    clamped to the channel's limit) minus the new rule's output."""
+    old = kp * ch.e + ch.i + kd * ch.dfilt + carried
+    return min(max(old, -ch.limit), ch.limit) - ch.u
+
+
 @njit(cache=True, inline="always")
 def time_smooth(
     switched: bool,
     has_prev: bool,
-    e_l: float,
-    e_a: float,
-    integ_l: float,
-    integ_a: float,
-    df_l: float,
-    df_a: float,
-    prev_kp_l: float,
-    prev_kd_l: float,
-    prev_kp_a: float,
-    prev_kd_a: float,
-    u_l: float,
-    u_a: float,
-    ts_l: float,
-    ts_a: float,
-    ts_age: float,
-    window: float,
-    dt: float,
-    lim_l: float,
-    lim_a: float,
+    old: OldGains,
+    lin: Channel,
+    ang: Channel,
+    tr: Transition,
+    timing: tuple[float, float],
     cub: np.ndarray,
-) -> tuple[float, float, float, float, float, float]:
+) -> tuple[float, float, Transition, float]:
     """Time-domain smoothing (SPEC §5, second reading), one control period.
 
-    At a switch the output continues from what the old rule (gains prev_*, kept in the robot's
-    state) gives now and joins the new rule's output u along a cubic over `window` seconds:
-    u_out = u + offset * (1 - w(age / window)). A switch inside a running transition starts
-    from the output then in force. Returns (u_l, u_a, offset_l, offset_a, age, share) and
-    writes the cubics of the offsets in the time since the switch to cub[0:4] (linear) and
-    cub[4:8] (angular); share = w is the new rule's weight (1 once the window has passed).
+    At a switch the output continues from what the old rule (gains `old`, kept in the robot's
+    state) gives now and joins the new rule's output (lin.u, ang.u) along a cubic over the
+    window: u_out = u + offset * (1 - w(age / window)). A switch inside a running transition
+    starts from the output then in force. timing: (window [s], dt [s]). Returns (u_l, u_a,
+    the transition, share) and writes the cubics of the offsets in the time since the switch
+    to cub[0:4] (linear) and cub[4:8] (angular); share = w is the new rule's weight (1 once
+    the window has passed).
     """
+    window, dt = timing
+    offset_l, offset_a, age = tr
     if switched:
         fade = 0.0
-        if ts_age < window:
-            fade = 1.0 - smoothstep(ts_age / window)
-        old_l = prev_kp_l * e_l + integ_l + prev_kd_l * df_l + ts_l * fade
-        old_a = prev_kp_a * e_a + integ_a + prev_kd_a * df_a + ts_a * fade
-        ts_l = min(max(old_l, -lim_l), lim_l) - u_l
-        ts_a = min(max(old_a, -lim_a), lim_a) - u_a
-        ts_age = 0.0
+        if age < window:
+            fade = 1.0 - smoothstep(age / window)
+        offset_l = _offset(old.kp_l, old.kd_l, lin, offset_l * fade)
+        offset_a = _offset(old.kp_a, old.kd_a, ang, offset_a * fade)
+        age = 0.0
     elif has_prev:
-        ts_age += dt
+        age += dt
+    u_l = lin.u
+    u_a = ang.u
     for i in range(8):
         cub[i] = 0.0
     share = 1.0
-    if ts_age < window:
-        share = smoothstep(ts_age / window)
-        u_l = min(max(u_l + ts_l * (1.0 - share), -lim_l), lim_l)
-        u_a = min(max(u_a + ts_a * (1.0 - share), -lim_a), lim_a)
-        w3 = window * window * window
-        cub[0] = 2.0 * ts_l / w3
-        cub[1] = -3.0 * ts_l / (window * window)
-        cub[3] = ts_l
-        cub[4] = 2.0 * ts_a / w3
-        cub[5] = -3.0 * ts_a / (window * window)
-        cub[7] = ts_a
-    return u_l, u_a, ts_l, ts_a, ts_age, share
+    if age < window:
+        share = smoothstep(age / window)
+        u_l = min(max(u_l + offset_l * (1.0 - share), -lin.limit), lin.limit)
+        u_a = min(max(u_a + offset_a * (1.0 - share), -ang.limit), ang.limit)
+        _transition_cubic(offset_l, window, cub[0:4])
+        _transition_cubic(offset_a, window, cub[4:8])
+    return u_l, u_a, Transition(offset_l, offset_a, age), share
+
+
+@njit(cache=True, inline="always")
+def _transition_cubic(offset: float, window: float, out: np.ndarray) -> None:
+    """The offset's cubic in the time since the switch, offset (1 - w(t / window)): its
+    coefficients a, b, c, d (c = 0: zero slope at the switch)."""
+    w3 = window * window * window
+    out[0] = 2.0 * offset / w3
+    out[1] = -3.0 * offset / (window * window)
+    out[3] = offset
 
 
 # --- for people and the REST API ------------------------------------------------------------
@@ -378,13 +420,7 @@ def infer(
     rule, share = blend_gains(
         float(e_l),
         abs_e_a,
-        table.distance_thresholds_m,
-        table.distance_above,
-        len(table.distance_thresholds_m),
-        table.angle_thresholds_rad,
-        table.angle_above,
-        len(table.angle_thresholds_rad),
-        table.gains,
+        table.arrays(),
         distance_band_m / 2.0,
         angle_band_rad / 2.0,
         gains_out,

@@ -41,7 +41,9 @@ Memory is a fixed number of accumulators per robot, whatever the number of steps
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -150,78 +152,101 @@ def finalize_array(state: np.ndarray, dt: float) -> np.ndarray:
     return np.column_stack(cols)
 
 
-@njit(cache=True, inline="always")
-def update(m, t, x, y, tx, ty, u_l, u_a, ul_prev, ua_prev, switched, has_prev, tol, ss_from,
-           head_step):  # fmt: skip
-    """One control period of the online metrics.
+class MetricSettings(NamedTuple):
+    """What the online metrics read besides the trace: the settling tolerance [m], the start
+    of the steady-state window [s], and the distance the reference point must move in one
+    control period for its forward axis to follow [m] (heading_speed_min_m_s * dt)."""
 
-    m: the M_COUNT accumulators in the order of the state columns from S_HX; (x, y) the UGV's
-    true position and (tx, ty) the reference point at time t; u_* the commands of this and the
-    previous period; switched: the rule in force changed at this period. Returns (m',
-    cross-track deviation, along-track lead)."""
-    (hx, hy, ptx, pty, sum_cross, n, max_along, max_cross, sum_ss_cross, n_ss, sum_ss_dist,
-     last_out, jump_l, jump_a, switches, sum_dist, side0, max_over, sw_jump_l,
-     sw_jump_a) = m  # fmt: skip
-    moved = False
-    if n > 0.0:
-        mdx = tx - ptx
-        mdy = ty - pty
-        md = math.sqrt(mdx * mdx + mdy * mdy)
-        if md > head_step:
-            inv = 1.0 / md
-            hx = mdx * inv
-            hy = mdy * inv
-            moved = True
+    tolerance_m: float
+    steady_from_s: float
+    heading_step_m: float
+
+
+@njit(cache=True, inline="always")
+def update(acc, t, pos, ref, command, switched, cfg):  # fmt: skip
+    """One control period of the online metrics, updating the accumulators in place.
+
+    acc: a row of the kernel's state (the accumulators at S_HX.., the previous commands at
+    S_UL_PREV/S_UA_PREV, S_HAS_PREV whether a period ran before); pos (x, y): the UGV's true
+    position, ref (tx, ty): the reference point, at time t [s]; command (u_l, u_a): this
+    period's commands; switched: the rule in force changed at this period; cfg: a
+    MetricSettings. Returns (cross-track deviation, along-track lead)."""
+    x, y = pos
+    tx, ty = ref
+    moved = _follow_forward_axis(acc, tx, ty, cfg.heading_step_m)
     rx = x - tx
     ry = y - ty
+    hx = acc[L.S_HX]
+    hy = acc[L.S_HY]
     along = rx * hx + ry * hy
     side = rx * hy - ry * hx  # signed cross-track deviation
     cross = abs(side)
+    dist = math.sqrt(rx * rx + ry * ry)
+    _overshoot(acc, side, cross, moved, cfg.tolerance_m)
+    if t >= cfg.steady_from_s:
+        acc[L.S_N_SS] += 1.0
+        acc[L.S_SUM_SS_CROSS] += cross
+        acc[L.S_SUM_SS_DIST] += dist
+    if dist > cfg.tolerance_m:
+        acc[L.S_LAST_OUT_T] = t
+    if acc[L.S_HAS_PREV] > 0.5:
+        _jumps(acc, command, switched)
+    acc[L.S_SUM_CROSS] += cross
+    acc[L.S_N] += 1.0
+    acc[L.S_MAX_ALONG] = max(acc[L.S_MAX_ALONG], along)
+    acc[L.S_MAX_CROSS] = max(acc[L.S_MAX_CROSS], cross)
+    acc[L.S_SUM_DIST] += dist
+    return cross, along
+
+
+@njit(cache=True, inline="always")
+def _follow_forward_axis(acc, tx, ty, step):  # fmt: skip
+    """The UAV's forward axis follows the reference point's motion over the last period when
+    it moved more than `step` [m]; returns whether it did. Remembers the point."""
+    moved = False
+    if acc[L.S_N] > 0.0:
+        mdx = tx - acc[L.S_PTX]
+        mdy = ty - acc[L.S_PTY]
+        md = math.sqrt(mdx * mdx + mdy * mdy)
+        if md > step:
+            inv = 1.0 / md
+            acc[L.S_HX] = mdx * inv
+            acc[L.S_HY] = mdy * inv
+            moved = True
+    acc[L.S_PTX] = tx
+    acc[L.S_PTY] = ty
+    return moved
+
+
+@njit(cache=True, inline="always")
+def _overshoot(acc, side, cross, moved, tol):  # fmt: skip
+    """The side of the track taken when the UAV first moves (2: not yet; 0: on the track,
+    within tol), and the largest crossing to the other side since (the largest c if on it)."""
+    side0 = acc[L.S_SIDE0]
     if moved & (side0 == 2.0):  # the side is taken once the UAV's track is known
         side0 = 0.0
         if cross > tol:
             side0 = 1.0 if side > 0.0 else -1.0
+        acc[L.S_SIDE0] = side0
     over = 0.0  # until the UAV moves; finalize() falls back on the peak if it never does
     if side0 != 2.0:
         over = cross if side0 == 0.0 else -side0 * side
-    dist = math.sqrt(rx * rx + ry * ry)
-    if t >= ss_from:
-        n_ss += 1.0
-        sum_ss_cross += cross
-        sum_ss_dist += dist
-    if dist > tol:
-        last_out = t
-    if has_prev:
-        dl = abs(u_l - ul_prev)
-        da = abs(u_a - ua_prev)
-        jump_l = max(jump_l, dl)
-        jump_a = max(jump_a, da)
-        if switched:
-            switches += 1.0
-            sw_jump_l = max(sw_jump_l, dl)
-            sw_jump_a = max(sw_jump_a, da)
-    m = (hx, hy, tx, ty, sum_cross + cross, n + 1.0, max(max_along, along),
-         max(max_cross, cross), sum_ss_cross, n_ss, sum_ss_dist, last_out, jump_l, jump_a,
-         switches, sum_dist + dist, side0, max(max_over, over), sw_jump_l,
-         sw_jump_a)  # fmt: skip
-    return m, cross, along
+    acc[L.S_MAX_OVER] = max(acc[L.S_MAX_OVER], over)
 
 
 @njit(cache=True, inline="always")
-def load(st):
-    """The accumulators of one state row, as update() takes them."""
-    o = L.M_FIRST
-    return (st[o], st[o + 1], st[o + 2], st[o + 3], st[o + 4], st[o + 5], st[o + 6],
-            st[o + 7], st[o + 8], st[o + 9], st[o + 10], st[o + 11], st[o + 12], st[o + 13],
-            st[o + 14], st[o + 15], st[o + 16], st[o + 17], st[o + 18],
-            st[o + 19])  # fmt: skip
-
-
-@njit(cache=True, inline="always")
-def store(st, m) -> None:
-    o = L.M_FIRST
-    for i in range(L.M_COUNT):
-        st[o + i] = m[i]
+def _jumps(acc, command, switched):  # fmt: skip
+    """The commands' changes since the previous period: the largest of all, and the largest
+    in periods where the rule changed (counted)."""
+    u_l, u_a = command
+    dl = abs(u_l - acc[L.S_UL_PREV])
+    da = abs(u_a - acc[L.S_UA_PREV])
+    acc[L.S_MAX_JUMP_L] = max(acc[L.S_MAX_JUMP_L], dl)
+    acc[L.S_MAX_JUMP_A] = max(acc[L.S_MAX_JUMP_A], da)
+    if switched:
+        acc[L.S_SWITCHES] += 1.0
+        acc[L.S_MAX_SW_JUMP_L] = max(acc[L.S_MAX_SW_JUMP_L], dl)
+        acc[L.S_MAX_SW_JUMP_A] = max(acc[L.S_MAX_SW_JUMP_A], da)
 
 
 def initial(row: np.ndarray, yaw0_rad: float) -> None:
@@ -235,49 +260,47 @@ def initial(row: np.ndarray, yaw0_rad: float) -> None:
 
 
 @njit(cache=True)
-def _evaluate(row, t, x, y, tx, ty, u_l, u_a, rule, tol, ss_from, head_step):  # fmt: skip
-    m = load(row)
+def _evaluate(row, cols, rule, cfg):  # fmt: skip
+    """update() over a trace: cols (t, x, y, target x, target y, u_linear, u_angular)."""
+    t, x, y, tx, ty, u_l, u_a = cols
     path = 0.0
     for k in range(t.shape[0]):
-        has_prev = k > 0
-        j = k - 1 if has_prev else 0
-        switched = has_prev & (rule[k] != rule[j])
-        m, _c, _a = update(m, t[k], x[k], y[k], tx[k], ty[k], u_l[k], u_a[k], u_l[j], u_a[j],
-                           switched, has_prev, tol, ss_from, head_step)  # fmt: skip
-        if has_prev:
+        j = k - 1 if k > 0 else 0
+        switched = (k > 0) & (rule[k] != rule[j])
+        update(row, t[k], (x[k], y[k]), (tx[k], ty[k]), (u_l[k], u_a[k]), switched, cfg)
+        row[L.S_HAS_PREV] = 1.0
+        row[L.S_UL_PREV] = u_l[k]
+        row[L.S_UA_PREV] = u_a[k]
+        if k > 0:
             path += math.sqrt((x[k] - x[j]) ** 2 + (y[k] - y[j]) ** 2)
-    store(row, m)
     row[L.S_PATH] = path
 
 
+TRACE_COLUMNS = ("t", "x", "y", "target_x", "target_y", "u_linear", "u_angular")
+"""The columns of a trace the metrics read (names of sim.layout.REC_FIELDS), and "rule"."""
+
+
 def evaluate_trace(
-    t: np.ndarray,
-    x: np.ndarray,
-    y: np.ndarray,
-    target_x: np.ndarray,
-    target_y: np.ndarray,
-    u_linear: np.ndarray,
-    u_angular: np.ndarray,
-    rule: np.ndarray,
-    yaw0_rad: float = 0.0,
-    params: MetricParams | None = None,
+    columns: Mapping[str, np.ndarray], yaw0_rad: float = 0.0, params: MetricParams | None = None
 ) -> Metrics:
     """The metrics of a recorded or synthetic trace, by the same update the kernel runs.
 
-    Arrays of one control period per entry, equally spaced in t; path length is the polyline's.
+    columns: arrays of one control period per entry, equally spaced in t, named as a
+    `Trace`'s columns: TRACE_COLUMNS and "rule". Path length is the polyline's.
     """
     params = params or MetricParams()
     params.validate()
-    arrays = [np.ascontiguousarray(a, dtype=np.float64)
-              for a in (t, x, y, target_x, target_y, u_linear, u_angular)]  # fmt: skip
+    arrays = tuple(np.ascontiguousarray(columns[name], dtype=np.float64)
+                   for name in TRACE_COLUMNS)  # fmt: skip
+    rule = np.ascontiguousarray(columns["rule"], dtype=np.int64)
     n = len(arrays[0])
     if n < 1 or any(len(a) != n for a in arrays) or len(rule) != n:
         raise ValueError("trace columns must be non-empty and of one length")
-    dt = float(arrays[0][1] - arrays[0][0]) if n > 1 else 1.0
+    t = arrays[0]
+    dt = float(t[1] - t[0]) if n > 1 else 1.0
     row = np.zeros(L.N_STATE)
     initial(row, yaw0_rad)
-    ss_from = float(arrays[0][0]) + n * dt - params.steady_window_s - 1e-9
-    t_, x_, y_, tx_, ty_, ul_, ua_ = arrays
-    _evaluate(row, t_, x_, y_, tx_, ty_, ul_, ua_, np.ascontiguousarray(rule, dtype=np.int64),
-              params.tolerance_m, ss_from, params.heading_speed_min_m_s * dt)  # fmt: skip
-    return finalize(row, dt, t0=float(arrays[0][0]))
+    ss_from = float(t[0]) + n * dt - params.steady_window_s - 1e-9
+    cfg = MetricSettings(params.tolerance_m, ss_from, params.heading_speed_min_m_s * dt)
+    _evaluate(row, arrays, rule, cfg)
+    return finalize(row, dt, t0=float(t[0]))

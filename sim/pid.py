@@ -6,11 +6,44 @@
 - The derivative acts on the error, low-pass filtered (time constant tau), zero on the first
   period; for the angular channel the error difference is wrapped across +-pi first.
 - The output is clamped to +-limit (the driver's limit in command units).
+
+The small tuples below are what the compiled kernel passes between its parts; numba keeps
+them in registers, so naming the values costs nothing.
 """
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 from numba import njit
+
+
+class Period(NamedTuple):
+    """The constants of one control period: dt [s], 1 / dt, and the derivative filter's
+    alpha_d = dt / (tau + dt)."""
+
+    dt: float
+    inv_dt: float
+    alpha_d: float
+
+
+class PidGains(NamedTuple):
+    kp: float
+    ki: float
+    kd: float
+
+
+class Channel(NamedTuple):
+    """One channel's period: the error it acted on, its clamped output u, the three terms
+    (i is also the next integral state), the next filtered derivative and the output limit."""
+
+    e: float
+    u: float
+    p: float
+    i: float
+    d: float
+    dfilt: float
+    limit: float
 
 
 @njit(cache=True, inline="always")
@@ -20,29 +53,23 @@ def pid_step(
     has_prev: bool,
     integ: float,
     dfilt: float,
-    kp: float,
-    ki: float,
-    kd: float,
-    dt: float,
-    inv_dt: float,
-    alpha_d: float,
+    gains: PidGains,
+    period: Period,
     limit: float,
-) -> tuple[float, float, float, float, float]:
-    """One period. e: error; de: e - e_prev (wrapped for angles); inv_dt = 1 / dt;
-    alpha_d = dt / (tau + dt).
-
-    Returns (u, p, i, d, dfilt'): the clamped output, its three terms (i is also the next
-    integral state) and the next filtered derivative."""
-    p = kp * e
+) -> Channel:
+    """One period. e: error; de: e - e_prev (wrapped for angles); has_prev: a period ran before
+    (else the derivative starts at zero); integ, dfilt: the channel's integral and filtered
+    derivative from the previous period."""
+    p = gains.kp * e
     if has_prev:
-        dfilt += alpha_d * (de * inv_dt - dfilt)
+        dfilt += period.alpha_d * (de * period.inv_dt - dfilt)
     else:
         dfilt = 0.0
-    d = kd * dfilt
-    trial = integ + ki * e * dt
+    d = gains.kd * dfilt
+    trial = integ + gains.ki * e * period.dt
     unclamped = p + trial + d
     if ((unclamped > limit) & (e > 0.0)) | ((unclamped < -limit) & (e < 0.0)):
-        trial = integ
+        trial = integ  # anti-windup: this period's increment would push the output further out
     trial = min(max(trial, -limit), limit)
     u = min(max(p + trial + d, -limit), limit)
-    return u, p, trial, d, dfilt
+    return Channel(e, u, p, trial, d, dfilt, limit)

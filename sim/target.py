@@ -12,7 +12,7 @@ import csv
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from numba import njit
@@ -55,25 +55,27 @@ class TargetSpec:
         tp = np.zeros(N_TGT)
         tp[: len(self.params)] = self.params
         tbl = self.table if self.table is not None else np.zeros((1, 4))
-        x, y = target_position(
-            self.kind, tp, np.ascontiguousarray(tbl[:, 0]), np.ascontiguousarray(tbl[:, 1]),
-            np.ascontiguousarray(tbl[:, 2]), 0, len(tbl), float(t),
-        )  # fmt: skip
+        flight = Recorded(np.ascontiguousarray(tbl[:, 0]), np.ascontiguousarray(tbl[:, 1]),
+                          np.ascontiguousarray(tbl[:, 2]), 0, len(tbl))  # fmt: skip
+        x, y = target_position(self.kind, tp, flight, float(t))
         return float(x), float(y)
 
 
+class Recorded(NamedTuple):
+    """Recorded trajectories as the compiled code reads them: the packed columns t [s], x, y
+    [m] of every trajectory in use, and the rows start .. start + length - 1 of this one."""
+
+    t: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    start: int
+    length: int
+
+
 @njit(cache=True, inline="always")
-def target_position(
-    kind: int,
-    tp: np.ndarray,
-    tbl_t: np.ndarray,
-    tbl_x: np.ndarray,
-    tbl_y: np.ndarray,
-    start: int,
-    length: int,
-    t: float,
-) -> tuple[float, float]:
-    """Ground position of the UAV at time t [s]. tp: the kind's parameters (N_TGT,)."""
+def target_position(kind: int, tp: np.ndarray, flight: Recorded, t: float) -> tuple[float, float]:
+    """Ground position of the UAV at time t [s]. tp: the kind's parameters (N_TGT,); flight:
+    the recorded trajectory (TGT_TABLE only)."""
     if kind == TGT_HOLD:
         return tp[0], tp[1]
     if kind == TGT_SEGMENT:
@@ -93,7 +95,13 @@ def target_position(
         return tp[0] + tp[2] * fm.cos(ang), tp[1] + tp[2] * fm.sin(ang)
     if kind == TGT_SINES:
         return _sines(tp, t)
-    # TGT_TABLE
+    return _interpolate(flight, t)  # TGT_TABLE
+
+
+@njit(cache=True, inline="always")
+def _interpolate(flight: Recorded, t: float) -> tuple[float, float]:
+    """A recorded trajectory at t: linear between its rows, held before and after them."""
+    tbl_t, tbl_x, tbl_y, start, length = flight
     last = start + length - 1
     if t <= tbl_t[start]:
         return tbl_x[start], tbl_y[start]
@@ -125,11 +133,7 @@ def _sines(tp: np.ndarray, t: float) -> tuple[float, float]:
 def target_track(
     kind: int,
     tp: np.ndarray,
-    tbl_t: np.ndarray,
-    tbl_x: np.ndarray,
-    tbl_y: np.ndarray,
-    start: int,
-    length: int,
+    flight: Recorded,
     k0: int,
     n: int,
     dt: float,
@@ -149,8 +153,7 @@ def target_track(
             out_y[s] = tp[1] + tp[2] * fm.sin(ang)
     else:
         for s in range(n):
-            out_x[s], out_y[s] = target_position(kind, tp, tbl_t, tbl_x, tbl_y, start, length,
-                                                 (k0 + s) * dt)  # fmt: skip
+            out_x[s], out_y[s] = target_position(kind, tp, flight, (k0 + s) * dt)
 
 
 # --- built-in scenarios --------------------------------------------------------------------

@@ -16,11 +16,13 @@ DT = 0.1
 def trace(n, x, y, tx, ty, u_l=None, u_a=None, rule=None, **kw):
     t = np.arange(n) * DT
     zeros = np.zeros(n)
-    return evaluate_trace(
-        t, np.broadcast_to(x, n), np.broadcast_to(y, n), np.broadcast_to(tx, n),
-        np.broadcast_to(ty, n), zeros if u_l is None else u_l, zeros if u_a is None else u_a,
-        np.zeros(n, dtype=int) if rule is None else rule, **kw,
-    )  # fmt: skip
+    columns = {
+        "t": t, "x": np.broadcast_to(x, n), "y": np.broadcast_to(y, n),
+        "target_x": np.broadcast_to(tx, n), "target_y": np.broadcast_to(ty, n),
+        "u_linear": zeros if u_l is None else u_l, "u_angular": zeros if u_a is None else u_a,
+        "rule": np.zeros(n, dtype=int) if rule is None else rule,
+    }  # fmt: skip
+    return evaluate_trace(columns, **kw)
 
 
 def test_following_beside_the_track_at_a_constant_offset():
@@ -104,8 +106,7 @@ def test_kernel_metrics_equal_the_definitions_applied_to_its_trace():
     for ctl in (C.traditional_pid(), C.expert(table), C.expert_smooth(table)):
         res = simulate(Case(target.rear(), ctl, duration_s=15.0))
         c = res.trace.columns
-        again = evaluate_trace(c["t"], c["x"], c["y"], c["target_x"], c["target_y"],
-                               c["u_linear"], c["u_angular"], c["rule"].astype(int))  # fmt: skip
+        again = evaluate_trace(c)
         online = res.metrics
         for name in ("average_deviation_m", "overshoot_m", "steady_state_deviation_m",
                      "time_cost_s", "max_control_jump", "rule_switches", "peak_deviation_m",

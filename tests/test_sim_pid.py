@@ -2,10 +2,11 @@
 
 import pytest
 
-from sim.pid import pid_step
+from sim.pid import Period, PidGains, pid_step
 
 DT = 0.02
 ALPHA = DT / (0.05 + DT)
+PERIOD = Period(DT, 1.0 / DT, ALPHA)
 
 
 def run(errors, kp, ki, kd, limit=10.0, gains_at=None):
@@ -16,8 +17,8 @@ def run(errors, kp, ki, kd, limit=10.0, gains_at=None):
         if gains_at and k in gains_at:
             kp, ki, kd = gains_at[k]
         de = 0.0 if prev is None else e - prev
-        u, p, i, d, dfilt = pid_step(e, de, prev is not None, integ, dfilt, kp, ki, kd, DT,
-                                     1.0 / DT, ALPHA, limit)  # fmt: skip
+        ch = pid_step(e, de, prev is not None, integ, dfilt, PidGains(kp, ki, kd), PERIOD, limit)
+        u, p, i, d, dfilt = ch.u, ch.p, ch.i, ch.d, ch.dfilt
         integ = i
         prev = e
         out.append((u, p, i, d))
