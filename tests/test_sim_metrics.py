@@ -101,16 +101,114 @@ def test_control_jumps_and_rule_switches():
     assert m.rule_switches == 3
 
 
-def test_kernel_metrics_equal_the_definitions_applied_to_its_trace():
-    table = kb.default_document().to_table()
-    for ctl in (C.traditional_pid(), C.expert(table), C.expert_smooth(table)):
-        res = simulate(Case(target.rear(), ctl, duration_s=15.0))
-        c = res.trace.columns
-        again = evaluate_trace(c)
-        online = res.metrics
-        for name in ("average_deviation_m", "overshoot_m", "steady_state_deviation_m",
-                     "time_cost_s", "max_control_jump", "rule_switches", "peak_deviation_m",
-                     "max_lead_m", "final_distance_m", "average_distance_m"):  # fmt: skip
-            assert getattr(again, name) == pytest.approx(getattr(online, name), abs=1e-12), name
-        # the trace's polyline is a chord of the integrated path
-        assert again.path_length_m == pytest.approx(online.path_length_m, rel=1e-3)
+def test_the_switch_jump_counts_only_the_periods_where_the_rule_changed():
+    # jumps of u_l: 1.0 (no switch), 0.5 (switch 0->1), 0.3, 0 (1->2), 0 (2->1)
+    # jumps of u_a: 0.9 (no switch), 0.4 (switch), 0.9, 0 (switch), 0.2 (switch)
+    m = trace(6, 0.0, 0.0, 0.0, 0.0,
+              u_l=np.array([0.0, 1.0, 1.5, 1.2, 1.2, 1.2]),
+              u_a=np.array([0.0, -0.9, -0.5, 0.4, 0.4, 0.2]),
+              rule=np.array([0, 0, 1, 1, 2, 1]))  # fmt: skip
+    assert m.max_switch_jump == {"linear": pytest.approx(0.5), "angular": pytest.approx(0.4)}
+    assert m.max_control_jump == {"linear": pytest.approx(1.0), "angular": pytest.approx(0.9)}
+    # no switch at all: no switch jump, whatever the commands do
+    calm = trace(4, 0.0, 0.0, 0.0, 0.0, u_l=np.array([0.0, 2.0, -2.0, 0.0]))
+    assert calm.max_switch_jump == {"linear": 0.0, "angular": 0.0}
+    assert calm.max_control_jump["linear"] == pytest.approx(4.0)
+
+
+def metrics_by_the_definitions(c, dt, yaw0, params=None):
+    """docs/metrics.md's figures computed afresh from a trace's columns with numpy, sharing
+    nothing with sim/metrics.py: the forward axis h, then c, s, a, e per period, then each
+    figure as the table defines it."""
+    params = params or MetricParams()
+    t, x, y, tx, ty = (np.asarray(c[k], dtype=float) for k in ("t", "x", "y", "target_x",
+                                                                "target_y"))  # fmt: skip
+    n = len(t)
+    step = np.hypot(np.diff(tx), np.diff(ty))
+    moves = np.concatenate([[False], step > params.heading_speed_min_m_s * dt])
+    h = np.empty((n, 2))
+    axis = np.array([np.cos(yaw0), np.sin(yaw0)])
+    for k in range(n):  # h follows the reference point's motion, held while it hovers
+        if moves[k]:
+            axis = np.array([tx[k] - tx[k - 1], ty[k] - ty[k - 1]]) / step[k - 1]
+        h[k] = axis
+    dx, dy = x - tx, y - ty
+    s = dx * h[:, 1] - dy * h[:, 0]
+    cross, lead, e = np.abs(s), dx * h[:, 0] + dy * h[:, 1], np.hypot(dx, dy)
+    window = t >= t[0] + n * dt - params.steady_window_s - 1e-9
+    if not moves.any():
+        overshoot = cross.max()
+    else:
+        first = int(np.argmax(moves))
+        s0 = s[first]
+        after = cross[first:] if abs(s0) <= params.tolerance_m else -np.sign(s0) * s[first:]
+        overshoot = max(0.0, after.max())
+    outside = np.flatnonzero(e > params.tolerance_m)
+    if outside.size == 0:
+        time_cost = 0.0
+    elif outside[-1] == n - 1:
+        time_cost = None
+    else:
+        time_cost = t[outside[-1] + 1] - t[0]
+    du_l, du_a = np.abs(np.diff(c["u_linear"])), np.abs(np.diff(c["u_angular"]))
+    switch = np.diff(np.asarray(c["rule"])) != 0
+    return {
+        "average_deviation_m": cross.mean(),
+        "overshoot_m": overshoot,
+        "steady_state_deviation_m": cross[window].mean(),
+        "time_cost_s": time_cost,
+        "max_control_jump": {"linear": du_l.max(), "angular": du_a.max()},
+        "max_switch_jump": {
+            "linear": du_l[switch].max(initial=0.0),
+            "angular": du_a[switch].max(initial=0.0),
+        },
+        "rule_switches": int(switch.sum()),
+        "peak_deviation_m": cross.max(),
+        "max_lead_m": max(0.0, lead.max()),
+        "final_distance_m": e[window].mean(),
+        "average_distance_m": e.mean(),
+        "path_length_m": np.hypot(np.diff(x), np.diff(y)).sum(),
+        "duration_s": n * dt,
+    }
+
+
+KERNEL_RUNS = {
+    "rear, PID": lambda t: Case(target.rear(), C.traditional_pid(), duration_s=15.0),
+    "rear, expert": lambda t: Case(target.rear(), C.expert(t), duration_s=15.0),
+    "rear, smooth": lambda t: Case(target.rear(), C.expert_smooth(t), duration_s=15.0),
+    "random, time smoothing": lambda t: Case(
+        target.random_motion(1), C.expert_smooth(t, C.Smoothing(mode="time")), duration_s=12.0
+    ),
+    "line, offset, start turned": lambda t: Case(
+        target.line(0.3, heading_deg=60.0),
+        C.expert(t),
+        duration_s=10.0,
+        start=(0.5, -1.0, 2.0),
+        formation_offset_m=(0.0, 0.6),
+    ),
+}
+SWITCHING = ("rear, smooth", "random, time smoothing")
+
+
+@pytest.mark.parametrize("name", KERNEL_RUNS)
+def test_kernel_metrics_equal_the_definitions_applied_to_its_trace(name):
+    """The kernel's online accumulators against docs/metrics.md applied to its own trace by
+    an independent numpy computation (the path length only within bounds: the trace's polyline
+    is made of chords of the integrated path)."""
+    case = KERNEL_RUNS[name](kb.default_document().to_table())
+    res = simulate(case)
+    c = res.trace.columns
+    want = metrics_by_the_definitions(c, case.dt_s, float(c["yaw"][0]))
+    got = res.metrics
+    if name in SWITCHING:  # switches whose jumps are not the run's largest: a switch jump
+        # taken every period would show here
+        assert want["rule_switches"] > 0
+        assert want["max_switch_jump"]["linear"] < want["max_control_jump"]["linear"]
+    for key, value in want.items():
+        if key == "path_length_m":
+            # chords of the arcs, and the trace ends before the last period's motion
+            assert value <= got.path_length_m <= 1.01 * value
+        elif value is None:
+            assert getattr(got, key) is None, key
+        else:
+            assert getattr(got, key) == pytest.approx(value, rel=1e-9, abs=1e-12), key
