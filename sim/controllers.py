@@ -1,7 +1,7 @@
 """The three controllers the paper compares, as specifications the kernel executes.
 
-- ``pid``: the traditional PID, fixed gains. Default: Table 1's rule for ordinary pursuit
-  (target ahead, |e_a| <= 60 deg, 3 m < e_l < 5 m): angular (0.3, 0.1, 0.08), linear (0.2, 0, 0).
+- ``pid``: the traditional PID, fixed gains. Default (sim.params.PID_GAINS): the gains of
+  Table 1's rule for ordinary pursuit (target ahead, |e_a| <= 60 deg, 3 m < e_l < 5 m).
   A PID tuned for ordinary following and left there, as the paper's baseline evidently was.
 - ``expert``: gains switched by the knowledge base's rules (hard switching).
 - ``expert-smooth``: the same with the cubic smoothing of eq. (15), read in the error domain

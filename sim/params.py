@@ -231,7 +231,7 @@ WINDOW = _p("window_s", "s", 0.5, "time-domain smoothing window", low=0.0, high=
 PID_GAINS = _p(
     "pid_gains",
     "command units",
-    (0.3, 0.1, 0.08, 0.2, 0.0, 0.0),
+    (0.3, 0.1, 0.08, 0.2, 0.0, 0.0),  # Table 1's rules[1][0] (sim reads no kb: a test ties them)
     "gains of the traditional PID, angular (kp, ki, kd) then linear (kp, ki, kd)",
     low=0.0,
     high=MAX_GAIN,

@@ -88,3 +88,18 @@ def test_table_shape_is_not_fixed_at_3x3():
     assert kb.infer(table, 0.5, math.radians(175.0)).gains["kp_a"] == 0.9
     assert kb.infer(table, 1.0, 0.0).row == 1  # 1 m belongs to the row above
     assert kb.infer(table, 0.99, 0.0).row == 0
+
+
+def test_the_traditional_pids_default_gains_are_table_1s_rule_for_ordinary_pursuit():
+    """sim cannot read the knowledge base (data flows one way), so sim.params restates the
+    gains of rules[1][0]; this keeps the two equal, read from the JSON file itself."""
+    import json
+    from pathlib import Path
+
+    from sim.params import PID_GAINS
+
+    data = json.loads((Path(kb.__file__).parent / "data" / "table1.json").read_text())
+    rule = data["rules"][1][0]
+    assert data["distance_thresholds_m"][:2] == [3.0, 5.0] and data["angle_thresholds_deg"][0] == 60
+    expected = [rule[c][t] for c in ("angular", "linear") for t in ("kp", "ki", "kd")]
+    assert list(PID_GAINS.default) == expected
