@@ -29,10 +29,11 @@ from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import ClientConnection, connect
 
 from app.live.view import (
-    SPEED_MAX,
-    SPEED_MIN,
+    FRAME_FILL,
     SceneView,
+    framing,
     outer_radius_m,
+    project,
     region_mesh,
     region_outline,
     rule_regions,
@@ -267,6 +268,54 @@ def test_the_drawn_cell_under_a_point_is_the_rule_the_knowledge_base_matches(
     assert containing == [infer(table, e_l, bearing).rule]
 
 
+# --- the camera's framing ------------------------------------------------------------------
+
+
+def look_at_wxyz(position: np.ndarray, look_at: np.ndarray) -> np.ndarray:
+    """A camera's orientation built by hand: +z towards look_at, +y down (world -z), +x right."""
+    z = (look_at - position) / np.linalg.norm(look_at - position)
+    down = np.array([0.0, 0.0, -1.0])
+    y = down - z * (down @ z)
+    y /= np.linalg.norm(y)
+    return viser.transforms.SO3.from_matrix(np.stack([np.cross(y, z), y, z], axis=1)).wxyz
+
+
+def test_a_point_on_the_view_axis_projects_to_the_centre_and_one_to_the_right_to_plus_x() -> None:
+    position, look_at = np.array([-5.0, 0.0, 0.0]), np.array([0.0, 0.0, 0.0])
+    wxyz = look_at_wxyz(position, look_at)
+    assert project(look_at, position, wxyz, 1.0, 1.5) == pytest.approx((0.0, 0.0, 5.0))
+    # Looking along +x with +z up, the world's -y is to the right and +z up (image y < 0).
+    x, y, _ = project((0.0, -1.0, 0.5), position, wxyz, 1.0, 1.5)
+    assert x == pytest.approx(1.0 / 5.0 / (math.tan(0.5) * 1.5))
+    assert y == pytest.approx(-0.5 / 5.0 / math.tan(0.5))
+
+
+@settings(max_examples=80, deadline=None)
+@given(
+    ugv=st.tuples(st.floats(-50, 50), st.floats(-50, 50)),
+    offset=st.tuples(st.floats(-12, 12), st.floats(-12, 12)),
+    altitude=st.floats(0.0, 5.0),
+    fov_deg=st.floats(30.0, 90.0),
+    aspect=st.floats(0.5, 2.5),
+)
+def test_the_framing_keeps_both_robots_inside_the_frame(
+    ugv: tuple[float, float],
+    offset: tuple[float, float],
+    altitude: float,
+    fov_deg: float,
+    aspect: float,
+) -> None:
+    uav = (ugv[0] + offset[0], ugv[1] + offset[1], altitude)
+    points = [(*ugv, 0.0), uav, (uav[0], uav[1], 0.0)]
+    fov = math.radians(fov_deg)
+    pose = framing(points, fov, aspect)
+    wxyz = look_at_wxyz(np.array(pose.position), np.array(pose.look_at))
+    for point in points:
+        x, y, depth = project(point, pose.position, wxyz, fov, aspect)
+        assert depth > 0
+        assert abs(x) < FRAME_FILL + 1e-9 and abs(y) < FRAME_FILL + 1e-9, (point, x, y)
+
+
 # --- SceneView against a viser client --------------------------------------------------------
 
 
@@ -416,52 +465,41 @@ def _gui_uuid(client: WireClient, label: str) -> str:
     return str(message["uuid"])
 
 
-@pytest.mark.parametrize(
-    ("label", "value", "command"),
-    [
-        ("Start", True, ("start", {})),
-        ("Pause", True, ("pause", {})),
-        ("Reset", True, ("reset", {})),
-        ("Speed (x real time)", 2.5, ("speed", {"factor": 2.5})),
-        ("Scenario", "circle", ("scenario", {"name": "circle"})),
-        ("Controller", "pid", ("controller", {"name": "pid"})),
-    ],
-)
-def test_the_gui_panel_sends_commands(
-    client: WireClient, commands: Commands, label: str, value: Any, command: tuple[str, dict]
+def test_the_panel_keeps_no_session_controls_the_page_has(client: WireClient) -> None:
+    # The page's bar starts, pauses, resets and sets the session: one set of controls.
+    client.wait_for(lambda m: m["type"] == "GuiCheckboxMessage" and m["props"]["label"] == "Follow")
+    labels = {m.get("props", {}).get("label") for m in client.snapshot()}
+    assert {"Follow", "Fit"} <= labels
+    assert not labels & {"Start", "Pause", "Reset", "Speed (x real time)", "Scenario", "Controller"}
+
+
+def test_follow_is_on_by_default_and_the_checkbox_frees_the_camera(
+    view: SceneView, client: WireClient, commands: Commands
 ) -> None:
     from viser import _messages as msgs
 
-    send_message(client.ws, msgs.GuiUpdateMessage(_gui_uuid(client, label), {"value": value}))
-    wait_until(lambda: bool(commands.calls), f"{label} to send a command")
-    assert commands.calls == [command]
+    assert view.follow
+    send_message(client.ws, msgs.GuiUpdateMessage(_gui_uuid(client, "Follow"), {"value": False}))
+    wait_until(lambda: not view.follow, "Follow off")
+    seen = len(client.snapshot())
+    view.update(frame(ugv={"x": 20.0, "y": 20.0, "yaw": 0.0}))
+    client.wait_for(is_position("/ugv", (20.0, 20.0, 0.0)))
+    time.sleep(0.2)
+    assert not [m for m in client.snapshot()[seen:] if m["type"].startswith("SetCamera")]
+    assert commands.calls == []  # the camera is the view's own business
 
 
-def test_the_speed_slider_spans_a_tenth_to_ten_times_real_time(client: WireClient) -> None:
-    slider = client.wait_for(
-        lambda m: m["type"] == "GuiSliderMessage" and m["props"]["label"] == "Speed (x real time)"
+def test_a_following_camera_looks_at_the_middle_of_the_two_robots(
+    view: SceneView, client: WireClient
+) -> None:
+    view.update(frame(ugv={"x": 10.0, "y": -4.0, "yaw": 0.0}, uav={"x": 12.0, "y": -3.0, "z": 1.5}))
+    # The first framing of a browser is a snap: the centre of the robots' bounding box.
+    client.wait_for(
+        lambda m: (
+            m["type"] == "SetCameraLookAtMessage"
+            and np.allclose(m["look_at"], (11.0, -3.5, 0.75), atol=1e-6)
+        )
     )
-    assert (slider["props"]["min"], slider["props"]["max"]) == (SPEED_MIN, SPEED_MAX)
-    assert (SPEED_MIN, SPEED_MAX) == (0.1, 10.0)
-
-
-def test_an_uploaded_csv_becomes_a_scenario_command(client: WireClient, commands: Commands) -> None:
-    from viser import _messages as msgs
-
-    uuid = _gui_uuid(client, "Scenario from CSV")
-    content = b"t,x,y\n0,0,0\n1,1,0\n"
-    send_message(
-        client.ws,
-        msgs.FileTransferStartUpload(
-            source_component_uuid=uuid, transfer_uuid="t1", filename="path.csv",
-            mime_type="text/csv", part_count=1, size_bytes=len(content),
-        ),
-    )  # fmt: skip
-    send_message(client.ws, msgs.FileTransferPart(uuid, "t1", 0, content))
-    wait_until(lambda: bool(commands.calls), "the upload to send a command")
-    assert commands.calls == [
-        ("scenario", {"csv_text": "t,x,y\n0,0,0\n1,1,0\n", "filename": "path.csv"})
-    ]
 
 
 # --- the one-port proxy ----------------------------------------------------------------------
@@ -521,9 +559,9 @@ def test_the_websocket_is_proxied_with_visers_subprotocol_both_ways(
         view.update(frame())
         proxied.wait_for(is_position("/ugv", (1.0, 2.0, 0.0)))
         send_message(
-            proxied.ws, msgs.GuiUpdateMessage(_gui_uuid(proxied, "Start"), {"value": True})
+            proxied.ws, msgs.GuiUpdateMessage(_gui_uuid(proxied, "Follow"), {"value": False})
         )
-        wait_until(lambda: commands.calls == [("start", {})], "the click through the proxy")
+        wait_until(lambda: not view.follow, "the click through the proxy")
     finally:
         proxied.close()
     wait_until(lambda: not view.has_clients, "the browser's close to reach viser")
@@ -563,53 +601,41 @@ def test_the_proxy_does_not_pass_on_requests_for_a_share_tunnel(
     try:
         send_message(proxied.ws, msgs.ShareUrlRequest())
         send_message(
-            proxied.ws, msgs.GuiUpdateMessage(_gui_uuid(proxied, "Reset"), {"value": True})
+            proxied.ws, msgs.GuiUpdateMessage(_gui_uuid(proxied, "Follow"), {"value": False})
         )
-        wait_until(lambda: commands.calls == [("reset", {})], "the click after the request")
+        wait_until(lambda: not view.follow, "the click after the request")
         time.sleep(0.2)  # the share request, had it passed, would run on viser's thread pool
         assert shares == []
     finally:
         proxied.close()
 
 
-def test_settings_changed_elsewhere_show_in_the_panel_without_a_command(
+def test_settings_changed_elsewhere_show_in_the_panels_status_without_a_command(
     view: SceneView, client: WireClient, commands: Commands
 ) -> None:
+    view.update(frame())
     view.show_settings(speed=3.0, scenario="lateral", controller="pid")
-    for label, value in (
-        ("Speed (x real time)", 3.0),
-        ("Scenario", "lateral"),
-        ("Controller", "pid"),
-    ):
-        uuid = _gui_uuid(client, label)
-        client.wait_for(
-            lambda m, uuid=uuid, value=value: (
-                m["type"] == "GuiUpdateMessage"
-                and m["uuid"] == uuid
-                and m["updates"] == {"value": value}
-            )
+    client.wait_for(
+        lambda m: (
+            m["type"] == "GuiUpdateMessage"
+            and "scenario=lateral · controller=pid · speed=3x" in str(m["updates"])
         )
+    )
     assert commands.calls == []
 
 
-def test_start_and_pause_are_enabled_by_the_frames_state(
-    view: SceneView, client: WireClient
-) -> None:
-    start, pause = _gui_uuid(client, "Start"), _gui_uuid(client, "Pause")
-
-    def disabled(uuid: str, value: bool) -> Callable[[dict[str, Any]], bool]:
-        return lambda m: (
-            m["type"] == "GuiUpdateMessage"
-            and m["uuid"] == uuid
-            and m["updates"].get("disabled") is value
+def test_a_browser_that_connects_asks_for_a_frame(view: SceneView) -> None:
+    assert not view.wants_frame
+    late = WireClient(f"ws://127.0.0.1:{view.port}")
+    try:
+        wait_until(lambda: view.wants_frame, "the new browser to ask for a frame")
+        view.update(frame(state="paused"))
+        assert not view.wants_frame
+        late.wait_for(
+            lambda m: m["type"] == "GuiUpdateMessage" and "**paused**" in str(m["updates"])
         )
-
-    view.update(frame(state="running"))
-    client.wait_for(disabled(start, True))  # Pause was enabled from the start
-    view.update(frame(state="paused"))
-    client.wait_for(disabled(start, False))
-    client.wait_for(disabled(pause, True))
-    client.wait_for(lambda m: m["type"] == "GuiUpdateMessage" and "**paused**" in str(m["updates"]))
+    finally:
+        late.close()
 
 
 def test_a_restarted_view_serves_its_scene_again(view: SceneView) -> None:

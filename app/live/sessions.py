@@ -694,9 +694,11 @@ class SessionManager:
         """This tick's frames, for the sessions someone watches that moved or changed."""
         due = []
         for s in self.sessions.values():
-            if not (s.dirty or (s.state == "running" and s.last_row is not None)):
-                continue
             view = s.view
+            # A browser that just opened the view gets a frame even from a paused session.
+            fresh = view is not None and getattr(view, "wants_frame", False)
+            if not (s.dirty or fresh or (s.state == "running" and s.last_row is not None)):
+                continue
             to_view = view is not None and getattr(view, "has_clients", False)
             if s.watchers > 0 or to_view:
                 due.append((s, view if to_view else None))

@@ -4,8 +4,13 @@
 nodes in it: a ground grid, the UGV (a two-wheel robot with a caster, its heading arrow), the UAV
 (a quadrotor at its altitude, a line down to its ground projection, draggable with viser's
 transform controls), trails of both over the last `TRAIL_WINDOW_S`, the tracking-error vector,
-and around the UGV the knowledge base's rule regions with the active cell lit. A small GUI panel
-turns clicks into `on_command(name, args)` calls; the simulation loop feeds `update(frame)`.
+and around the UGV the knowledge base's rule regions with the active cell lit. The camera
+follows the chase: it frames the UGV and the UAV (`framing`) and moves with them while "Follow"
+is on (the default); "Fit" re-frames once. The GUI panel floats minimized in a corner and holds
+only what the page does not (the status, the camera's controls): the page's bar starts, pauses
+and sets the session. Dragging the UAV is an `on_command("drag", ...)` call; the simulation loop
+feeds `update(frame)`. A browser that connects asks for a frame (`wants_frame`), so that a
+paused session's view shows where it stands without anyone moving the mouse.
 
 The geometry of the rule regions is plain functions over the thresholds (`rule_regions`,
 `region_mesh`, `region_outline`), drawn in the UGV's frame: x ahead, y to the left, metres.
@@ -24,22 +29,23 @@ from typing import Any
 import numpy as np
 import viser
 
-from sim.controllers import CONTROLLER_NAMES
-from sim.target import BUILTIN
-
 __all__ = [
+    "FOLLOW_DIRECTION",
     "SPEED_MAX",
     "SPEED_MIN",
+    "CameraPose",
     "RuleRegion",
     "SceneView",
+    "framing",
     "outer_radius_m",
+    "project",
     "region_mesh",
     "region_outline",
     "rule_regions",
 ]
 
 SPEED_MIN, SPEED_MAX = 0.1, 10.0
-"""Real-time factors the speed slider offers."""
+"""Real-time factors a session runs at (the page's speed field; shown in the panel's status)."""
 TRAIL_WINDOW_S = 20.0
 """Trails show the last this many simulated seconds."""
 TRAIL_MIN_STEP_M = 0.02
@@ -47,6 +53,20 @@ TRAIL_MIN_STEP_M = 0.02
 TRAIL_MAX_POINTS = 400
 SLOW_UPDATE_PERIOD_S = 0.1
 """Trails and the status text (the bulky part) are re-sent at most this often, wall clock."""
+
+FOLLOW_DIRECTION = (-0.42, -0.62, 0.66)
+"""From the framed point towards the camera (normalised in `framing`): behind, left, above."""
+FRAME_MARGIN_M = 1.5
+"""Room kept around the two robots in the frame."""
+FRAME_MIN_DISTANCE_M = 5.0
+"""The camera comes no closer than this to the framed point."""
+FRAME_FILL = 0.7
+"""The framed sphere spans this share of the frame's narrower side."""
+CAMERA_PERIOD_S = 0.05
+"""A following camera is moved at most this often (wall clock)."""
+CAMERA_SMOOTHING_S = 0.35
+"""Time constant of the following camera's low-pass (wall clock): it glides, never jumps."""
+DEFAULT_FOV_RAD = math.radians(50.0)
 
 _GROUND_Z = 0.005  # [m] rule regions lie just above the grid so they do not flicker against it
 _ARC_STEP_RAD = math.radians(5.0)
@@ -138,6 +158,63 @@ def region_outline(
     return np.concatenate(segments).astype(np.float32)
 
 
+@dataclass(frozen=True)
+class CameraPose:
+    """Where a camera is and what it looks at (world frame, metres; +z up)."""
+
+    position: tuple[float, float, float]
+    look_at: tuple[float, float, float]
+
+
+def framing(
+    points: Sequence[Sequence[float]],
+    fov_rad: float,
+    aspect: float,
+    direction: Sequence[float] = FOLLOW_DIRECTION,
+) -> CameraPose:
+    """The camera pose that frames `points` (N x 3): it looks at the centre of their bounding
+    box from `direction`, far enough that the sphere around them (plus `FRAME_MARGIN_M`) fills
+    `FRAME_FILL` of the frame's narrower side. `fov_rad` is the vertical field of view,
+    `aspect` width / height."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    centre = (p.min(axis=0) + p.max(axis=0)) / 2.0
+    radius = float(np.linalg.norm(p - centre, axis=1).max()) + FRAME_MARGIN_M
+    half_v = fov_rad / 2.0
+    half_h = math.atan(math.tan(half_v) * max(aspect, 1e-3))
+    half = math.atan(FRAME_FILL * math.tan(min(half_v, half_h)))
+    distance = max(FRAME_MIN_DISTANCE_M, radius / math.sin(half))
+    d = np.asarray(direction, dtype=np.float64)
+    d = d / np.linalg.norm(d)
+    position = centre + d * distance
+    return CameraPose(
+        (float(position[0]), float(position[1]), float(position[2])),
+        (float(centre[0]), float(centre[1]), float(centre[2])),
+    )
+
+
+def project(
+    point: Sequence[float],
+    position: Sequence[float],
+    wxyz: Sequence[float],
+    fov_rad: float,
+    aspect: float,
+) -> tuple[float, float, float]:
+    """A world point in a viser camera's normalised image coordinates: (x, y) in [-1, 1] inside
+    the frame (x right, y down) and the depth along the view (> 0: in front). viser's cameras
+    look along their +z with +y down (OpenCV's convention): P_world = R p_camera + position."""
+    w, x, y, z = (float(v) for v in wxyz)
+    rotation = np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+    cam = rotation.T @ (np.asarray(point, np.float64) - np.asarray(position, np.float64))
+    t = math.tan(fov_rad / 2.0)
+    return float(cam[0] / cam[2] / (t * aspect)), float(cam[1] / cam[2] / t), float(cam[2])
+
+
 def _yaw_wxyz(yaw_rad: float) -> tuple[float, float, float, float]:
     return (math.cos(yaw_rad / 2), 0.0, 0.0, math.sin(yaw_rad / 2))
 
@@ -198,7 +275,13 @@ class SceneView:
         self._last_state: str | None = None
         self._nodes: dict[str, Any] = {}
         self._gui: dict[str, Any] = {}
-        self._echo = threading.local()  # set while show_settings() moves the GUI itself
+        self._settings_text = ""
+        self._last_frame: dict | None = None
+        self._wants_frame = False
+        self._follow = True
+        # client id -> ((look_at, distance), when): where its following camera was last put
+        self._framed: dict[int, tuple[tuple[np.ndarray, float], float]] = {}
+        self._last_camera_move = -math.inf
 
     # -- lifecycle -------------------------------------------------------------------------
 
@@ -209,12 +292,16 @@ class SceneView:
                 # A restarted view draws everything anew on its new server.
                 self._uav_z, self._last_state, self._dragging = None, None, False
                 self._last_slow_update = -math.inf
+                self._framed.clear()
                 self._server = viser.ViserServer(
                     host=self._host, port=0, label=f"session {self.session_id}", verbose=False
                 )
                 self._build_scene(self._server)
                 self._build_gui(self._server)
                 self._draw_rules()
+                self._server.on_client_connect(self._on_client_connect)
+                if self._last_frame is not None:
+                    self._frame_initial_camera(self._last_frame)
             return self._server.get_port()
 
     def stop(self) -> None:
@@ -236,6 +323,49 @@ class SceneView:
         if self._server is None:
             raise RuntimeError(f"the view of session {self.session_id!r} is not started")
         return self._server.get_port()
+
+    @property
+    def wants_frame(self) -> bool:
+        """Whether a browser connected since the last frame shown: the simulation should send
+        one now, even if its session is paused and nothing changed."""
+        return self._wants_frame
+
+    @property
+    def follow(self) -> bool:
+        """Whether the camera follows the robots (the panel's "Follow" checkbox)."""
+        return self._follow
+
+    def camera_states(self) -> list[dict[str, Any]]:
+        """Each connected browser's camera as it last reported it (world frame): position,
+        wxyz, look_at, fov_rad (vertical), aspect (width / height). For tests and tools."""
+        server = self._server
+        out: list[dict[str, Any]] = []
+        if server is None:
+            return out
+        for client in server.get_clients().values():
+            cam = client.camera
+            if cam.update_timestamp == 0.0:
+                continue
+            out.append(
+                {
+                    "position": [float(v) for v in cam.position],
+                    "wxyz": [float(v) for v in cam.wxyz],
+                    "look_at": [float(v) for v in cam.look_at],
+                    "fov_rad": float(cam.fov),
+                    "aspect": float(cam.aspect),
+                }
+            )
+        return out
+
+    def fit(self) -> None:
+        """Frame the robots in every browser's view now (the panel's "Fit" button)."""
+        with self._lock:
+            frame = self._last_frame
+            server = self._server
+            if frame is None or server is None:
+                return
+            for client in server.get_clients().values():
+                self._move_camera(client, frame, snap=True)
 
     @property
     def lit_rule(self) -> int | None:
@@ -262,13 +392,77 @@ class SceneView:
             self._draw_rules()
 
     def update(self, frame: dict) -> None:
-        """Show one telemetry frame (the live loop's "frame" message); nothing without clients."""
+        """Show one telemetry frame (the live loop's "frame" message); nothing without clients
+        (the frame is kept, to frame the camera of the next browser that connects)."""
         with self._lock:
+            self._last_frame = frame
             server = self._server
-            if server is None or not server.get_clients():
+            if server is None:
                 return
+            clients = server.get_clients()
+            if not clients:
+                return
+            self._wants_frame = False
             with server.atomic():
                 self._show(frame)
+            now = time.monotonic()
+            if self._follow and now - self._last_camera_move >= CAMERA_PERIOD_S:
+                self._last_camera_move = now
+                for client in clients.values():
+                    self._move_camera(client, frame, snap=False)
+
+    # -- the camera ------------------------------------------------------------------------
+
+    @staticmethod
+    def _framed_points(frame: dict) -> list[tuple[float, float, float]]:
+        ugv, uav = frame["ugv"], frame["uav"]
+        ax, ay, az = float(uav["x"]), float(uav["y"]), float(uav.get("z", 0.0))
+        return [(float(ugv["x"]), float(ugv["y"]), 0.0), (ax, ay, az), (ax, ay, 0.0)]
+
+    def _move_camera(self, client: Any, frame: dict, *, snap: bool) -> None:
+        """Point one browser's camera at the robots: at once (`snap`), or a low-passed step
+        towards the framing, so that a following camera glides."""
+        cam = client.camera
+        known = cam.update_timestamp != 0.0 and cam.fov > 0 and cam.image_height > 0
+        fov = float(cam.fov) if known else DEFAULT_FOV_RAD
+        aspect = float(cam.aspect) if known else 1.0
+        pose = framing(self._framed_points(frame), fov, aspect)
+        target = np.array(pose.look_at)
+        distance = float(np.linalg.norm(np.subtract(pose.position, pose.look_at)))
+        now = time.monotonic()
+        previous = self._framed.get(client.client_id)
+        if not snap and previous is not None:
+            (look_at, dist), then = previous[0], previous[1]
+            a = 1.0 - math.exp(-max(0.0, now - then) / CAMERA_SMOOTHING_S)
+            target = look_at + a * (target - look_at)
+            distance = dist + a * (distance - dist)
+        self._framed[client.client_id] = ((target, distance), now)
+        d = np.asarray(FOLLOW_DIRECTION, np.float64)
+        position = target + d / np.linalg.norm(d) * distance
+        with client.atomic():
+            cam.up_direction = (0.0, 0.0, 1.0)
+            cam.position = tuple(position)
+            cam.look_at = tuple(target)
+
+    def _frame_initial_camera(self, frame: dict) -> None:
+        server = self._server
+        if server is None:
+            return
+        pose = framing(self._framed_points(frame), DEFAULT_FOV_RAD, 1.0)
+        server.initial_camera.position = pose.position
+        server.initial_camera.look_at = pose.look_at
+
+    def _on_client_connect(self, client: Any) -> None:
+        # A new browser: frame it on what is known, and ask the simulation for a frame.
+        with self._lock:
+            self._wants_frame = True
+            frame = self._last_frame
+            if frame is not None and self._server is not None:
+                self._frame_initial_camera(frame)
+                try:
+                    self._move_camera(client, frame, snap=True)
+                except Exception:  # a browser gone already: its next connection is framed
+                    self._framed.pop(client.client_id, None)
 
     def _show(self, frame: dict) -> None:
         t = float(frame.get("t", 0.0))
@@ -294,16 +488,13 @@ class SceneView:
         self._light(rule.get("index"))
         state = str(frame.get("state", ""))
         state_changed, self._last_state = state != self._last_state, state
-        if state_changed:
-            self._gui["start"].disabled = state == "running"
-            self._gui["pause"].disabled = state != "running"
         now = time.monotonic()
         # A change of state is shown at once (a paused loop may send no more frames).
         if state_changed or now - self._last_slow_update >= SLOW_UPDATE_PERIOD_S:
             self._last_slow_update = now
             n["ugv_trail"].points = self._trails["ugv"].segments()
             n["uav_trail"].points = self._trails["uav"].segments()
-            self._gui["status"].content = _status_text(frame)
+            self._gui["status"].content = _status_text(frame, self._settings_text)
 
     def show_settings(
         self,
@@ -312,21 +503,23 @@ class SceneView:
         scenario: str | None = None,
         controller: str | None = None,
     ) -> None:
-        """Show the session's settings in the GUI panel when they were changed elsewhere (the
-        REST API, another tab); this calls no on_command. A CSV scenario leaves the dropdown."""
+        """Show the session's settings in the panel's status line (they are set on the page's
+        bar, or over REST); this calls no on_command. A CSV scenario is named as it is."""
         if self._server is None:
             return
-        self._echo.active = True
-        try:
-            g = self._gui
+        with self._lock:
+            parts = dict(
+                item.split("=", 1) for item in self._settings_text.split(" · ") if "=" in item
+            )
+            if scenario is not None:
+                parts["scenario"] = str(scenario)
+            if controller is not None:
+                parts["controller"] = str(controller)
             if speed is not None:
-                g["speed"].value = _speed(speed)
-            if scenario in BUILTIN:
-                g["scenario"].value = scenario
-            if controller in CONTROLLER_NAMES:
-                g["controller"].value = controller
-        finally:
-            self._echo.active = False
+                parts["speed"] = f"{_speed(speed):g}x"
+            self._settings_text = " · ".join(f"{k}={v}" for k, v in parts.items())
+            if self._last_frame is not None:
+                self._gui["status"].content = _status_text(self._last_frame, self._settings_text)
 
     # -- drawing ---------------------------------------------------------------------------
 
@@ -472,48 +665,27 @@ class SceneView:
     def _build_gui(self, server: viser.ViserServer) -> None:
         gui, g = server.gui, self._gui
         # viser's share button would open a tunnel through its share service: not from here.
-        gui.configure_theme(show_share_button=False)
+        gui.configure_theme(show_share_button=False, control_width="small")
+        # The page's bar holds the session's controls; the panel keeps the status and the
+        # camera, minimized in the top right corner, where the framing leaves room.
+        gui.main_panel.float(x=-8, y=8)
+        gui.main_panel.minimize()
         g["status"] = gui.add_markdown("waiting for the simulation")
-        with gui.add_folder("Simulation"):
-            for name, label in (("start", "Start"), ("pause", "Pause"), ("reset", "Reset")):
-                g[name] = gui.add_button(label)
-                g[name].on_click(self._button_command(name))
-            speed = gui.add_slider(
-                "Speed (x real time)",
-                min=SPEED_MIN,
-                max=SPEED_MAX,
-                step=0.1,
-                initial_value=1.0,
-                marks=(0.1, 1.0, 5.0, 10.0),
-            )
-            speed.on_update(lambda _event: self._command("speed", {"factor": _speed(speed.value)}))
-            scenario = gui.add_dropdown("Scenario", options=tuple(BUILTIN), initial_value="rear")
-            scenario.on_update(lambda _event: self._command("scenario", {"name": scenario.value}))
-            upload = gui.add_upload_button(
-                "Scenario from CSV",
-                icon=viser.Icon.UPLOAD,
-                mime_type=".csv,text/csv",
-                hint="a CSV trajectory: header t,x,y[,z]",
-            )
-            upload.on_upload(
-                lambda _event: self._command(
-                    "scenario",
-                    {
-                        "csv_text": upload.value.content.decode("utf-8", errors="replace"),
-                        "filename": upload.value.name,
-                    },
-                )
-            )
-            controller = gui.add_dropdown(
-                "Controller", options=CONTROLLER_NAMES, initial_value="expert-smooth"
-            )
-            controller.on_update(
-                lambda _event: self._command("controller", {"name": controller.value})
-            )
-        g.update(speed=speed, scenario=scenario, upload=upload, controller=controller)
+        follow = gui.add_checkbox(
+            "Follow",
+            initial_value=True,
+            hint="the camera frames the UGV and the UAV as they move; off: orbit freely",
+        )
+        follow.on_update(lambda _event: self._set_follow(bool(follow.value)))
+        fit = gui.add_button("Fit", hint="frame the UGV and the UAV now")
+        fit.on_click(lambda _event: self.fit())
+        gui.add_markdown("Drag the UAV (red) to move it; the page's bar starts and pauses.")
+        g.update(follow=follow, fit=fit)
 
-    def _button_command(self, name: str) -> Callable[[Any], None]:
-        return lambda _event: self._command(name, {})
+    def _set_follow(self, on: bool) -> None:
+        self._follow = on
+        if on:
+            self.fit()
 
     async def _on_uav_drag(self, event: viser.TransformControlsEvent) -> None:
         # async: runs on viser's event loop, so start/update/end reach on_command in order.
@@ -522,15 +694,14 @@ class SceneView:
         self._command("drag", {"x": x, "y": y, "phase": event.phase})
 
     def _command(self, name: str, args: dict) -> None:
-        if not getattr(self._echo, "active", False):
-            self._on_command(name, args)
+        self._on_command(name, args)
 
 
 def _speed(value: float) -> float:
     return min(SPEED_MAX, max(SPEED_MIN, round(float(value), 3)))
 
 
-def _status_text(frame: dict) -> str:
+def _status_text(frame: dict, settings: str = "") -> str:
     rule = frame.get("rule") or {}
     rule_text = f"rule {rule.get('index')} {rule.get('name', '')}".strip() if rule else "no rule"
     e_l = float(frame.get("e_l", math.nan))
@@ -538,4 +709,5 @@ def _status_text(frame: dict) -> str:
     return (
         f"**{frame.get('state', '?')}** · t = {float(frame.get('t', 0.0)):.1f} s  \n"
         f"{rule_text} · e_l = {e_l:.2f} m · e_a = {e_a_deg:.0f}°"
+        + (f"  \n{settings}" if settings else "")
     )
