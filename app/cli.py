@@ -254,7 +254,20 @@ def build_parser() -> argparse.ArgumentParser:
     from app.tune.command import add_parser as add_tune_parser
 
     add_tune_parser(sub, _add_run_options, _whole)
+    # `--scenari rear` is an unknown flag, not `--scenario` (argparse's abbreviations, off).
+    for each in _parsers(parser):
+        each.allow_abbrev = False
     return parser
+
+
+def _parsers(parser: argparse.ArgumentParser) -> list[argparse.ArgumentParser]:
+    """The parser and every subcommand's parser under it."""
+    out = [parser]
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for child in dict.fromkeys(action.choices.values()):
+                out += _parsers(child)
+    return out
 
 
 def _spec(args: argparse.Namespace, **fixed: Any) -> Any:
@@ -539,7 +552,12 @@ def _join_negative_lists(argv: Sequence[str]) -> list[str]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(_join_negative_lists(sys.argv[1:] if argv is None else argv))
+    args, unknown = parser.parse_known_args(
+        _join_negative_lists(sys.argv[1:] if argv is None else argv)
+    )
+    if unknown:  # told with the subcommand's usage, not the top level's
+        sub = next(p for p in _parsers(parser) if p.prog == f"{parser.prog} {args.command}")
+        sub.error(f"unrecognized arguments: {' '.join(unknown)}")
     try:
         return int(args.handler(args))
     except CliError as exc:

@@ -102,7 +102,8 @@ def serve(host: str | None = None, port: int | None = None, db_url: str | None =
         if exc.code in (0, None):
             raise
         print(
-            f"expertpid: error: cannot listen on {settings.host}:{settings.port}",
+            f"expertpid: error: cannot listen on {settings.host}:{settings.port} (in use? "
+            "choose another port: EXPERTPID_PORT=8080 make run, or expertpid serve --port 8080)",
             file=sys.stderr,
         )
         return 2
