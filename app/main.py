@@ -16,7 +16,7 @@ from fastapi import APIRouter, FastAPI
 from pydantic import BaseModel
 
 from app.access import announce_mode
-from app.api import compare, exercises, health, kbs, meta, sessions, tune
+from app.api import compare, exercises, health, kbs, meta, sessions, tune, whoami
 from app.errors import StrictJSONResponse, install_error_handlers
 from app.exercises import ResultsBook, load_exercises
 from app.live.loop import TickLoop
@@ -145,6 +145,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     install_error_handlers(app)
     app.include_router(health.router)
     app.include_router(meta.router)
+    app.include_router(whoami.router)
     app.include_router(kbs.router)
     app.include_router(sessions.router)
     app.include_router(sessions.stats_router)

@@ -1,14 +1,22 @@
 """The browser page: `static/` served by the app itself at `/` (index.html) and `/static/`,
 with its favicon, so that a fresh load needs nothing from another host and no request fails.
 Plain ES modules, no build step; uPlot is vendored in static/vendor/uplot (scripts/vendor-uplot).
+
+The reference pages docs/*.md are served as HTML at /doc/<name> (markdown-it-py, CommonMark with
+tables; every heading has its GitHub-style anchor, so /doc/metrics#average_deviation_m lands on
+that metric's definition), raw at /doc/<name>.md, their pictures at /doc/img/<file>.png. Only
+the files in docs/ (and docs/img/) by their plain names are served: no path reaches elsewhere.
 """
 
 from __future__ import annotations
 
+import html
+import re
+from functools import lru_cache
 from pathlib import Path
 
 from fastapi import APIRouter, FastAPI, Request
-from fastapi.responses import FileResponse
+from fastapi.responses import FileResponse, HTMLResponse
 from fastapi.staticfiles import StaticFiles
 
 from app.errors import ApiError
@@ -17,6 +25,68 @@ STATIC_DIR = Path(__file__).resolve().parent.parent / "static"
 DOCS_DIR = Path(__file__).resolve().parent.parent / "docs"
 
 router = APIRouter(include_in_schema=False)
+
+_NAME = re.compile(r"[a-z][a-z0-9_-]{0,40}")
+_IMAGE = re.compile(r"[a-z0-9][a-z0-9_-]{0,60}\.png")
+_MD_LINK = re.compile(r'href="([a-z][a-z0-9_-]*)\.md(#[^"]*)?"')
+
+_STYLE = """
+body { font: 15px/1.5 system-ui, sans-serif; color: #1b1f24; max-width: 60em; margin: 0 auto;
+       padding: 12px 20px 40px; }
+nav { font-size: 13px; color: #5b6470; border-bottom: 1px solid #d5dae0; padding-bottom: 6px; }
+nav a { margin-right: 10px; }
+h1, h2, h3 { line-height: 1.25; } h3 { margin-top: 1.4em; }
+:target { background: #fff3c4; }
+code { background: #f0f3f7; padding: 0 3px; border-radius: 3px; font-size: 0.92em; }
+pre { background: #f6f7f9; border: 1px solid #d5dae0; padding: 8px; overflow: auto; }
+pre code { background: none; padding: 0; }
+table { border-collapse: collapse; margin: 8px 0; display: block; overflow-x: auto; }
+th, td { border: 1px solid #d5dae0; padding: 3px 8px; vertical-align: top; text-align: left; }
+img { max-width: 100%; border: 1px solid #d5dae0; }
+"""
+
+
+def doc_names() -> list[str]:
+    """The pages served: the names of docs/*.md."""
+    return sorted(p.stem for p in DOCS_DIR.glob("*.md") if _NAME.fullmatch(p.stem))
+
+
+def _doc_path(name: str) -> Path:
+    if not _NAME.fullmatch(name) or name not in doc_names():
+        raise ApiError(404, [f"name (path parameter): no document {name!r}"])
+    return DOCS_DIR / f"{name}.md"
+
+
+@lru_cache(maxsize=1)
+def _markdown():  # type: ignore[no-untyped-def]
+    from markdown_it import MarkdownIt
+    from mdit_py_plugins.anchors import anchors_plugin
+
+    md = MarkdownIt("commonmark", {"html": False}).enable("table")
+    md.use(anchors_plugin, min_level=1, max_level=6, permalink=True, permalinkSymbol="¶")
+    return md
+
+
+def render_doc(name: str, text: str) -> str:
+    """One docs page as a whole HTML document: links to a sibling page's .md go to its HTML
+    page (anchor kept), the navigation names every page."""
+    rendered = _markdown().render(text)
+    body = _MD_LINK.sub(lambda m: f'href="{m.group(1)}{m.group(2) or ""}"', rendered)
+    title = next((line[2:].strip() for line in text.splitlines() if line.startswith("# ")), name)
+    nav = " ".join(f'<a href="{n}">{n}</a>' for n in doc_names())
+    return (
+        '<!doctype html>\n<html lang="en">\n<head>\n<meta charset="utf-8">\n'
+        '<meta name="viewport" content="width=device-width, initial-scale=1">\n'
+        f"<title>{html.escape(title)} - expertpid-lab</title>\n<style>{_STYLE}</style>\n"
+        f'</head>\n<body>\n<nav><a href="../">the lab</a> · docs: {nav} · '
+        f'<a href="{name}.md">this page as Markdown</a></nav>\n<main>\n{body}</main>\n'
+        "</body>\n</html>\n"
+    )
+
+
+@lru_cache(maxsize=64)
+def _rendered(name: str, mtime_ns: int) -> str:
+    return render_doc(name, (DOCS_DIR / f"{name}.md").read_text(encoding="utf-8"))
 
 
 @router.get("/")
@@ -37,12 +107,39 @@ async def page_features(request: Request) -> dict[str, bool]:
     return {"viewer": getattr(live, "make_view", None) is not None}
 
 
+@router.get("/doc/img/{file}")
+async def doc_image(file: str) -> FileResponse:
+    """A picture of the docs (docs/img/*.png)."""
+    path = DOCS_DIR / "img" / file
+    if not _IMAGE.fullmatch(file) or not path.is_file():
+        raise ApiError(404, [f"file (path parameter): no picture {file!r}"])
+    return FileResponse(path, media_type="image/png", headers={"Cache-Control": "max-age=300"})
+
+
 @router.get("/doc/{name}.md")
-async def doc(name: str) -> FileResponse:
-    """docs/metrics.md and docs/model.md, which the page links to (the definitions)."""
-    if name not in ("metrics", "model"):
-        raise ApiError(404, [f"name (path parameter): no document {name!r}"])
-    return FileResponse(DOCS_DIR / f"{name}.md", media_type="text/plain; charset=utf-8")
+async def doc_markdown(name: str) -> FileResponse:
+    """A docs page as its Markdown text."""
+    return FileResponse(_doc_path(name), media_type="text/plain; charset=utf-8")
+
+
+@router.get("/doc/{name}")
+async def doc(name: str) -> HTMLResponse:
+    """A docs page as HTML, with an anchor on every heading."""
+    path = _doc_path(name)
+    return HTMLResponse(
+        _rendered(name, path.stat().st_mtime_ns), headers={"Cache-Control": "no-cache"}
+    )
+
+
+@router.get("/doc")
+async def doc_index() -> HTMLResponse:
+    """Every docs page, linked."""
+    items = "".join(f'<li><a href="doc/{n}">{n}</a></li>' for n in doc_names())
+    return HTMLResponse(
+        '<!doctype html>\n<html lang="en"><head><meta charset="utf-8">'
+        f"<title>docs - expertpid-lab</title></head><body><h1>Docs</h1><ul>{items}</ul>"
+        "</body></html>\n"
+    )
 
 
 def install_page(app: FastAPI) -> None:
