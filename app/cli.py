@@ -177,7 +177,13 @@ def _run_options(args: argparse.Namespace, **fixed: Any) -> RunOptions:
         raise CliError("; ".join(_describe_option_error(e) for e in exc.errors())) from None
 
 
+def _csv(values: tuple[float, ...]) -> str:
+    return ",".join(f"{v:g}" for v in values)
+
+
 def build_parser() -> argparse.ArgumentParser:
+    from app.sweep import DEFAULT_SCALES, DEFAULT_SPEEDS
+
     parser = argparse.ArgumentParser(
         prog="expertpid",
         description="UGV tracking a UAV with an expert PID whose gains come from a knowledge base.",
@@ -215,15 +221,15 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run_options(sweep, exclude=("controller",))
     sweep.add_argument(
         "--scales",
-        default="1,2,3,4,5,6,8",
+        default=_csv(DEFAULT_SCALES),
         metavar="K,K,..",
-        help="command scales (default 1,2,3,4,5,6,8)",
+        help=f"command scales (default {_csv(DEFAULT_SCALES)})",
     )
     sweep.add_argument(
         "--speeds",
-        default="0.4,0.6,0.8,1.0",
+        default=_csv(DEFAULT_SPEEDS),
         metavar="V,V,..",
-        help="speed limits in m/s (default 0.4,0.6,0.8,1.0)",
+        help=f"speed limits in m/s (default {_csv(DEFAULT_SPEEDS)})",
     )
     sweep.add_argument("--json", action="store_true")
     sweep.set_defaults(handler=_sweep)

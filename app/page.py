@@ -132,6 +132,30 @@ async def doc(name: str) -> HTMLResponse:
     )
 
 
+_REPORT_IMG = re.compile(r'<img src="([a-z]+\.png)"')
+
+
+@router.get("/api/tune/{job_id}/report.html")
+async def tune_report_html(job_id: str, request: Request) -> HTMLResponse:
+    """A tuning job's report (GET /api/tune/{id}/report, Markdown) as an HTML fragment for
+    the page's Tune panel: its tables as tables, its plots linked to .../report/<name>.png
+    (relative to the page)."""
+    jobs = request.app.state.tune_jobs
+    job = jobs.get(job_id)
+    if job is None:
+        raise ApiError(404, [f"id: no tuning job {job_id!r}"])
+    if job.report_dir is None:
+        raise ApiError(404, ["report: this job was started without report: true"])
+    if job.state != "done":
+        raise ApiError(409, [f"report: the job is {job.state}; its report comes when it is done"])
+    text = (job.report_dir / "README.md").read_text(encoding="utf-8")
+    fragment = _REPORT_IMG.sub(
+        lambda m: f'<img src="api/tune/{html.escape(job_id)}/report/{m.group(1)}"',
+        _markdown().render(text),
+    )
+    return HTMLResponse(fragment, headers={"Cache-Control": "no-cache"})
+
+
 @router.get("/doc")
 async def doc_index() -> HTMLResponse:
     """Every docs page, linked."""

@@ -17,6 +17,10 @@ from sim.engine import Batch
 from sim.scenarios import RunSpec, build_case
 
 CHECKS = ("average_deviation", "overshoot", "time_cost", "steady_state", "jump_halved")
+DEFAULT_SCALES = (1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0)
+"""`expertpid sweep --scales` and POST /api/sweep's `scales` when not given."""
+DEFAULT_SPEEDS = (0.4, 0.6, 0.8, 1.0)
+"""`expertpid sweep --speeds` [m/s] and POST /api/sweep's `speeds` when not given."""
 
 
 def direction(m: dict[str, dict[str, Any]]) -> dict[str, bool]:

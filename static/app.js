@@ -1,7 +1,9 @@
 // The page: the user's own live session (its id remembered in localStorage), its 3D view,
 // the bar, the knowledge-base editor, the live plots from the telemetry websocket, and the
-// comparison. window.__lab holds the page's state (session, editor, charts, switches).
-import { call, download, href } from "./api.js";
+// comparison. window.__lab holds the page's state (session, editor, charts, switches). The
+// lab's constants (controllers, scenarios, metric labels, the sweep's grid) come from
+// GET /api/meta, defined once in Python; the first steps' strip is remembered in localStorage.
+import { call, download, el, href } from "./api.js";
 import { Compare } from "./compare.js";
 import { Editor } from "./editor.js";
 import { Plots } from "./plots.js";
@@ -9,6 +11,38 @@ import { Plots } from "./plots.js";
 const $ = (id) => document.getElementById(id);
 const STORE_KEY = "expertpid.session";
 const CSV_KEY = "expertpid.csv";
+const GUIDE_KEY = "expertpid.guide";
+const GUIDE_STEPS = ["start", "apply", "compare"];
+
+/** The first steps' strip: Start; then change a gain and Apply; then Compare. Each step is
+ * ticked when done; the strip goes once all are, or on "Got it", and stays gone (localStorage). */
+class Guide {
+  constructor() {
+    try { this.state = JSON.parse(localStorage.getItem(GUIDE_KEY)) || {}; } catch { this.state = {}; }
+    $("guide-close").addEventListener("click", () => { this.state.closed = true; this.save(); });
+    this.show();
+  }
+
+  done(step) {
+    if (this.state[step]) return;
+    this.state[step] = true;
+    this.save();
+  }
+
+  save() {
+    try { localStorage.setItem(GUIDE_KEY, JSON.stringify(this.state)); } catch { /* private mode */ }
+    this.show();
+  }
+
+  get finished() { return Boolean(this.state.closed) || GUIDE_STEPS.every((k) => this.state[k]); }
+
+  show() {
+    for (const k of GUIDE_STEPS) $(`guide-${k}`).classList.toggle("done", Boolean(this.state[k]));
+    const next = GUIDE_STEPS.find((k) => !this.state[k]);
+    for (const k of GUIDE_STEPS) $(`guide-${k}`).classList.toggle("next", k === next);
+    $("guide").hidden = this.finished;
+  }
+}
 
 class Lab {
   constructor() {
@@ -17,6 +51,7 @@ class Lab {
     this.frames = 0;
     this.lastFrame = null;
     try { this.csv = JSON.parse(localStorage.getItem(CSV_KEY)); } catch { this.csv = null; }
+    this.guide = new Guide();
     this.editor = new Editor(this);
     this.plots = new Plots(this);
     this.compare = new Compare(this);
@@ -30,7 +65,12 @@ class Lab {
   }
 
   async start() {
-    this.features = (await call("GET", "/api/page")).data ?? {};
+    const [features, meta] = await Promise.all([call("GET", "/api/page"), call("GET", "/api/meta")]);
+    this.features = features.data ?? {};
+    if (!meta.ok) { this.message(`The lab's constants did not load: ${meta.problems.join("; ")}`, true); return; }
+    this.meta = meta.data;
+    this.fillChoices();
+    this.compare.setup(this.meta);
     const known = localStorage.getItem(STORE_KEY);
     let s = null;
     if (known) {
@@ -41,6 +81,16 @@ class Lab {
     if (!s) return;
     this.attach(s);
     await this.editor.load(s.kb.kb_id || "default");
+  }
+
+  /** The bar's choices, from GET /api/meta (the uploaded-CSV entry stays last). */
+  fillChoices() {
+    const options = (names) => names.map((n) => el("option", { value: n, text: n }));
+    const csv = $("scenario").querySelector('option[value="csv"]');
+    $("scenario").replaceChildren(...options(this.meta.scenarios), csv);
+    $("controller").replaceChildren(...options(this.meta.controllers));
+    const modes = this.meta.options?.smoothing?.enum;
+    if (modes?.length) $("smoothing").replaceChildren(...options(modes));
   }
 
   async newSession() {
@@ -87,6 +137,7 @@ class Lab {
       this.message("");
       this.sessionChanged(r.data);
       if (name === "reset") this.plots.clear();
+      if (name === "start") this.guide.done("start");
     };
     $("start").addEventListener("click", act("start"));
     $("pause").addEventListener("click", act("pause"));

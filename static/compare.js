@@ -1,23 +1,12 @@
 // Compare: POST /api/compare (the CLI's `compare --json`) on the session's scenario and
-// settings with the editor's draft; the Table-2-style metrics with units and links to their
-// definitions, and the three trajectories in one x-y plot. Sweep: POST /api/sweep, a table of
-// where the paper's direction holds.
+// settings with the editor's draft; every figure `expertpid compare` prints, in its order and
+// with its labels and units (GET /api/meta's `metrics`), each linked to its definition
+// (/doc/metrics#key), and the three trajectories in one x-y plot. Sweep: POST /api/sweep on
+// the grid typed in (the CLI's defaults, from /api/meta), a table of where the paper's
+// direction holds. Each keeps its own status line.
 import { call, el, fmt, href } from "./api.js";
 
 const $ = (id) => document.getElementById(id);
-const DOC = href("/doc/metrics.md");
-export const METRICS = [
-  ["historical average deviation", "average_deviation_m", "m"],
-  ["overshoot", "overshoot_m", "m"],
-  ["steady-state deviation", "steady_state_deviation_m", "m"],
-  ["time cost", "time_cost_s", "s"],
-  ["max control jump, linear", "max_control_jump.linear", "command units"],
-  ["max control jump, angular", "max_control_jump.angular", "command units"],
-  ["rule switches", "rule_switches", "count"],
-  ["peak deviation", "peak_deviation_m", "m"],
-  ["final distance", "final_distance_m", "m"],
-  ["path length", "path_length_m", "m"],
-];
 const COLORS = { pid: "#6c757d", expert: "#d1495b", "expert-smooth": "#1d4e89", reference: "#edae49" };
 
 const pick = (m, key) => key.split(".").reduce((o, k) => (o == null ? o : o[k]), m);
@@ -27,13 +16,22 @@ export class Compare {
     this.lab = lab;
     this.result = null;
     this.sweepResult = null;
+    this.metrics = [];
     $("compare").addEventListener("click", () => this.compare());
     $("sweep").addEventListener("click", () => this.sweep());
   }
 
-  status(text, bad = false) {
-    $("compare-status").textContent = text;
-    $("compare-status").classList.toggle("error", bad);
+  /** The rows and the sweep's grid, from GET /api/meta. */
+  setup(meta) {
+    this.metrics = meta.metrics;
+    this.checks = meta.sweep.checks;
+    $("sweep-scales").value = meta.sweep.scales.map((v) => fmt(v)).join(", ");
+    $("sweep-speeds").value = meta.sweep.speeds.map((v) => fmt(v)).join(", ");
+  }
+
+  status(text, bad = false, id = "compare-status") {
+    $(id).textContent = text;
+    $(id).classList.toggle("error", bad);
   }
 
   body() {
@@ -64,6 +62,9 @@ export class Compare {
     }
     this.result = r.data;
     this.request = body;
+    this.lab.guide.done("compare");
+    $("compare-empty").hidden = true;
+    $("xy").hidden = false;
     this.status(`${r.data.scenario}, seed ${r.data.seed}, ${fmt(r.data.duration_s)} s, knowledge base "${r.data.kb_name}"${r.data.diverged.length ? " — " + r.data.diverged.join("; ") : ""}`);
     this.renderMetrics(r.data.metrics);
     this.drawXY(r.data.trajectories);
@@ -71,12 +72,12 @@ export class Compare {
 
   renderMetrics(metrics) {
     const head = el("tr", {}, el("th", { scope: "col", text: "controller" }),
-      ...METRICS.map(([label, key, unit]) => el("th", { scope: "col" },
-        el("a", { href: `${DOC}#${key.split(".")[0]}`, text: label, title: `definition of ${key}` }),
-        el("span", { class: "unit", text: unit }))));
+      ...this.metrics.map((m) => el("th", { scope: "col", "data-key": m.key },
+        el("a", { href: href(`/doc/${m.doc}`), text: m.label, title: `definition of ${m.key}`, target: "_blank" }),
+        el("span", { class: "unit", text: m.unit || "\u00a0" }))));
     const rows = Object.entries(metrics).map(([name, m]) => el("tr", { "data-controller": name },
       el("th", { scope: "row", text: name }),
-      ...METRICS.map(([, key]) => el("td", { "data-key": key, text: fmt(pick(m, key)) }))));
+      ...this.metrics.map(({ key }) => el("td", { "data-key": key, text: fmt(pick(m, key)) }))));
     $("metrics").replaceChildren(el("caption", { text: "Table 2, simulated: lower is better" }), head, ...rows);
   }
 
@@ -137,21 +138,45 @@ export class Compare {
     ctx.fillText("x [m] →, y [m] ↑", pad, 14);
   }
 
+  /** "1, 2, 4" -> [1, 2, 4]; null (and the status says where) when it is not a list of numbers. */
+  grid(id, what) {
+    const text = $(id).value.trim();
+    const values = text.split(/[\s,;]+/).filter(Boolean).map(Number);
+    if (!values.length || values.some((v) => !Number.isFinite(v))) {
+      this.status(`Not swept: ${what}: ${JSON.stringify(text)} is not a list of numbers`, true, "sweep-status");
+      $(id).setAttribute("aria-invalid", "true");
+      return null;
+    }
+    $(id).removeAttribute("aria-invalid");
+    return values;
+  }
+
   async sweep() {
     const body = this.body();
     if (!body) { this.noCsv(); return; }
-    this.status("Sweeping…");
-    body.scales = [1, 2, 4, 6];
-    body.speeds = [0.4, 0.6, 0.8, 1.0];
+    const scales = this.grid("sweep-scales", "scales");
+    const speeds = scales && this.grid("sweep-speeds", "speeds");
+    if (!scales || !speeds) return;
+    body.scales = scales;
+    body.speeds = speeds;
+    this.status(`Sweeping ${scales.length} x ${speeds.length} grid points…`, false, "sweep-status");
     const r = await call("POST", "/api/sweep", body);
-    if (!r.ok) { this.status(`Not swept: ${r.problems.join("; ")}`, true); return; }
+    if (!r.ok) {
+      for (const [id, key] of [["sweep-scales", "scales"], ["sweep-speeds", "speeds"]]) {
+        if (r.problems.some((p) => p.startsWith(`${key}:`))) $(id).setAttribute("aria-invalid", "true");
+      }
+      this.status(`Not swept: ${r.problems.join("; ")}`, true, "sweep-status");
+      return;
+    }
     this.sweepResult = r.data;
-    this.status(`Sweep of ${r.data.scenario}: where expert-smooth beats the PID as the paper says (jump_halved: smoothing at most halves the jumps)`);
-    const head = el("tr", {}, el("th", { scope: "col", text: "command scale" }), el("th", { scope: "col", text: "v_max [m/s]" }),
-      ...r.data.checks.map((c) => el("th", { scope: "col", text: c })));
+    this.sweepRequest = body;
+    this.status(`Sweep of ${r.data.scenario}: where expert-smooth beats the PID as the paper says (jump_halved: smoothing at most halves the jumps)`, false, "sweep-status");
+    const checks = this.checks ?? r.data.checks;
+    const head = el("tr", {}, el("th", { scope: "col", text: "scale" }), el("th", { scope: "col", text: "v_max [m/s]" }),
+      ...checks.map((c) => el("th", { scope: "col", text: c })));
     const rows = r.data.rows.map((row) => el("tr", {}, el("th", { scope: "row", text: fmt(row.command_scale) }),
       el("td", { text: fmt(row.speed_max_m_s) }),
-      ...r.data.checks.map((c) => el("td", { class: row.holds[c] ? "yes" : "no", text: row.holds[c] ? "yes" : "no" }))));
+      ...checks.map((c) => el("td", { class: row.holds[c] ? "yes" : "no", "data-check": c, text: row.holds[c] ? "yes" : "no" }))));
     $("sweep-table").replaceChildren(el("caption", { text: "Where the paper's direction holds" }), head, ...rows);
   }
 }

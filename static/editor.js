@@ -50,6 +50,7 @@ export class Editor {
     const r = await call("GET", `/api/kbs/${encodeURIComponent(kbId)}`);
     if (!r.ok) { this.status(r.problems.join("; "), true); return; }
     this.kbId = kbId;
+    window.__tune?.kbChanged();
     this.etag = r.etag;
     this.version = r.data.version;
     this.setDraft(r.data);
@@ -62,6 +63,7 @@ export class Editor {
     const d = structuredClone(doc);
     for (const k of READ_ONLY) delete d[k];
     this.draft = d;
+    this.valid = null; // until the server accepts it (the smoothing check of render())
     this.render();
   }
 
@@ -85,9 +87,25 @@ export class Editor {
     this.smoothingChanged(false);
   }
 
+  /** The thresholds and sides the headers show: the draft's last ones the server accepted
+   * (a refused value stays in its field, marked, and the header keeps the valid one). */
+  shown(axis) {
+    const tKey = axis === "distance" ? "distance_thresholds_m" : "angle_thresholds_deg";
+    const sKey = axis === "distance" ? "distance_boundaries" : "angle_boundaries";
+    const v = this.valid;
+    if (v && v[tKey].length === this.draft[tKey].length) return [v[tKey], v[sKey]];
+    return [this.draft[tKey], this.draft[sKey]];
+  }
+
+  updateRanges() {
+    for (const span of $("grid").querySelectorAll(".range[data-axis]")) {
+      const axis = span.dataset.axis;
+      span.textContent = `${axis === "distance" ? "e_l" : "|e_a|"} ${this.range(axis, Number(span.dataset.k))}`;
+    }
+  }
+
   range(axis, k) {
-    const t = axis === "distance" ? this.draft.distance_thresholds_m : this.draft.angle_thresholds_deg;
-    const sides = axis === "distance" ? this.draft.distance_boundaries : this.draft.angle_boundaries;
+    const [t, sides] = this.shown(axis);
     const unit = axis === "distance" ? " m" : "°";
     const lo = k === 0 ? (axis === "distance" ? "0" : "0") : fmt(t[k - 1]);
     const hi = k === t.length ? (axis === "distance" ? "∞" : "180") : fmt(t[k]);
@@ -102,7 +120,8 @@ export class Editor {
     const tKey = isD ? "distance_thresholds_m" : "angle_thresholds_deg";
     const sKey = isD ? "distance_boundaries" : "angle_boundaries";
     const what = isD ? "row" : "column";
-    const th = el("th", { scope: isD ? "row" : "col" }, el("span", { class: "range", text: `${isD ? "e_l" : "|e_a|"} ${this.range(key, k)}` }));
+    const th = el("th", { scope: isD ? "row" : "col" }, el("span", { class: "range", "data-axis": key, "data-k": k,
+      text: `${isD ? "e_l" : "|e_a|"} ${this.range(key, k)}` }));
     if (k > 0) {
       const m = k - 1;
       const label = `${isD ? "distance" : "angle"} threshold ${m + 1} [${isD ? "m" : "deg"}]`;
@@ -201,19 +220,21 @@ export class Editor {
   // --- problems at their fields ---------------------------------------------------------
 
   clearProblems() {
-    for (const f of document.querySelectorAll("[aria-invalid=true]")) this.clearProblem(f);
+    for (const f of document.querySelectorAll(".editor [aria-invalid=true]")) f.removeAttribute("aria-invalid");
+    for (const m of document.querySelectorAll(".editor .problem")) m.remove();
   }
 
   clearProblem(field) {
     field.removeAttribute("aria-invalid");
-    const msg = field.parentElement?.querySelector(`.problem[data-for="${CSS.escape(field.dataset.path || "")}"]`);
-    msg?.remove();
+    for (const m of document.querySelectorAll(`.editor .problem[data-field="${CSS.escape(field.dataset.path || "")}"]`)) m.remove();
   }
 
-  /** Show each "path: reason" at its field; returns the problems that have no field here. */
+  /** Show each "path: reason" at its field, one message per field (the ones before are
+   * replaced, never added to); returns the problems that have no field here. */
   showProblems(problems, prefix = "") {
     this.clearProblems();
     const rest = [];
+    const byField = new Map();
     for (const p of problems) {
       let [path, reason] = splitProblem(p);
       if (prefix && path.startsWith(prefix)) path = path.slice(prefix.length);
@@ -221,8 +242,13 @@ export class Editor {
       const field = path && (document.querySelector(`.editor [data-path="${CSS.escape(path)}"]`)
         || document.querySelector(`.editor [data-path^="${CSS.escape(path)}["], .editor [data-path^="${CSS.escape(path)}."]`));
       if (!field) { rest.push(p); continue; }
+      if (!byField.has(field)) byField.set(field, []);
+      byField.get(field).push({ path, text: `${path}: ${reason}` });
+    }
+    for (const [field, items] of byField) {
       field.setAttribute("aria-invalid", "true");
-      const msg = el("span", { class: "problem", "data-for": path, role: "alert", text: `${path}: ${reason}` });
+      const msg = el("span", { class: "problem", "data-for": items[0].path, "data-field": field.dataset.path,
+        role: "alert", text: [...new Set(items.map((i) => i.text))].join("; ") });
       field.insertAdjacentElement("afterend", msg);
     }
     return rest;
@@ -242,12 +268,15 @@ export class Editor {
     this.clearProblems();
     this.lab.sessionChanged(r.data);
     this.status(`Applied to session ${sid} (sha256 ${String(r.data.kb.sha256 || "").slice(0, 10)}…)`);
+    this.lab.guide?.done("apply");
     return true;
   }
 
   async save() {
+    $("refused").hidden = true;
     const r = await call("PUT", `/api/kbs/${encodeURIComponent(this.kbId)}`, this.draft, { "If-Match": this.etag || "*" });
     if (r.status === 412) { await this.conflict(); return; }
+    if (r.status === 401 || r.status === 403) { this.refused(r.status); return; }
     if (!r.ok) {
       const rest = this.showProblems(r.problems);
       this.status(`Not saved: ${rest.length ? rest.join("; ") : "see the marked fields"}`, true);
@@ -258,25 +287,58 @@ export class Editor {
     this.version = r.data.version;
     $("conflict").hidden = true;
     this.status(`Saved as version ${r.data.version} of "${this.kbId}"`);
+    this.lab.guide?.done("apply");
     await Promise.all([this.listLibrary(), this.listVersions()]);
   }
 
-  /** Someone saved in between: show what they changed against this draft, offer to load
-   * theirs or keep both (save this draft as a new knowledge base). Nothing is overwritten. */
+  /** A save the server refused for want of the instructor's token: said in plain words, the
+   * draft kept, and the two things a student can do with it offered. */
+  refused(status) {
+    const box = $("refused");
+    box.replaceChildren(
+      el("strong", { text: status === 403 ? "That token is not the instructor's: nothing was saved."
+        : "Saving to the shared library is for the instructor: nothing was saved." }),
+      el("p", { text: "Your draft is kept. You can keep it as a JSON file, or run it in your own session:" }),
+      el("button", { type: "button", id: "refused-export", text: "Export JSON", onclick: () => this.export() }),
+      " ",
+      el("button", { type: "button", id: "refused-apply", text: "Apply to my session", onclick: async () => {
+        if (await this.apply()) box.hidden = true;
+      } }),
+    );
+    box.hidden = false;
+    this.status("Not saved: the shared library is the instructor's", true);
+  }
+
+  /** Someone saved in between: show what differs, theirs against mine, and offer to load
+   * theirs, keep mine (my next Save then replaces theirs) or save mine as a new knowledge
+   * base. Nothing is overwritten. */
   async conflict() {
     const r = await call("GET", `/api/kbs/${encodeURIComponent(this.kbId)}`);
     const box = $("conflict");
     if (!r.ok) { this.status(r.problems.join("; "), true); return; }
     const theirs = r.data;
     this.theirs = theirs;
-    const changes = diffDocs(theirs, this.draft);
+    const rows = diffRows(theirs, this.draft);
+    const table = el("table", { class: "metrics conflict-diff", "aria-label": "Theirs against mine" },
+      el("tr", {}, el("th", { scope: "col", text: "where" }),
+        el("th", { scope: "col", class: "theirs", text: `theirs (version ${theirs.version}, saved meanwhile)` }),
+        el("th", { scope: "col", class: "mine", text: "mine (your draft)" })),
+      ...(rows.length ? rows : [{ where: "nothing", a: "the same content", b: "the same content" }]).map((d) =>
+        el("tr", {}, el("th", { scope: "row", text: d.where }), el("td", { class: "theirs", text: d.a }),
+          el("td", { class: "mine", text: d.b }))));
     box.replaceChildren(
       el("strong", { text: `Conflict: version ${theirs.version} of "${this.kbId}" was saved by someone else since you loaded version ${this.version}. Your draft is kept; nothing was overwritten.` }),
-      el("p", { text: "Theirs differs from your draft in:" }),
-      el("ul", {}, ...(changes.length ? changes : ["nothing: the same content"]).map((c) => el("li", { text: c }))),
-      el("button", { type: "button", id: "conflict-reload", text: "Load theirs (discard my draft)", onclick: () => this.load(this.kbId) }),
+      table,
+      el("button", { type: "button", id: "conflict-reload", text: "Load theirs", title: "discard my draft", onclick: () => this.load(this.kbId) }),
       " ",
-      el("button", { type: "button", id: "conflict-copy", text: "Save mine as a new knowledge base", onclick: () => this.saveAsNew() }),
+      el("button", { type: "button", id: "conflict-keep", text: "Keep mine", title: `keep editing my draft; Save then writes it over version ${theirs.version}`, onclick: () => {
+        this.etag = r.etag;
+        this.version = theirs.version;
+        box.hidden = true;
+        this.status(`Kept your draft: Save now writes it as the version after ${theirs.version}`);
+      } }),
+      " ",
+      el("button", { type: "button", id: "conflict-copy", text: "Save mine as new", title: "a new knowledge base in the library; theirs stays", onclick: () => this.saveAsNew() }),
     );
     box.hidden = false;
     this.status(`Not saved: conflict with version ${theirs.version}`, true);
@@ -348,8 +410,13 @@ export class Editor {
       const r = await this.lab.patch({ ...bands, ...(w > 0 ? { window_s: w } : {}) }, ["distance_band_m", "angle_band_deg", "window_s"]);
       if (!r) this.showProblems(this.lab.lastProblems ?? []);
     }
-    const r = await call("POST", "/api/smoothing", { kb: this.draft, ...bands });
+    const sent = structuredClone(this.draft);
+    const r = await call("POST", "/api/smoothing", { kb: sent, ...bands });
     const table = $("cubics");
+    if (r.ok || !r.problems.some((p) => p.startsWith("kb."))) {
+      this.valid = sent; // the server accepts this draft: its thresholds are the headers'
+      this.updateRanges();
+    }
     if (!r.ok) {
       const rest = this.showProblems(r.problems, "kb.");
       table.replaceChildren(el("caption", { class: "problem", text: rest.join("; ") || "see the marked fields" }));
@@ -366,25 +433,28 @@ export class Editor {
   }
 }
 
-/** What differs between two documents, as "cell row,col (name): linear.kp 0.2 -> 0.3" lines. */
-export function diffDocs(a, b) {
+/** What differs between two documents, row by row: {where, a, b} with a's and b's values. */
+export function diffRows(a, b) {
   const out = [];
   for (const k of ["name", "distance_thresholds_m", "distance_boundaries", "angle_thresholds_deg", "angle_boundaries"]) {
-    if (JSON.stringify(a[k]) !== JSON.stringify(b[k])) out.push(`${k}: ${JSON.stringify(a[k])} -> ${JSON.stringify(b[k])}`);
+    if (JSON.stringify(a[k]) !== JSON.stringify(b[k])) out.push({ where: k, a: JSON.stringify(a[k]), b: JSON.stringify(b[k]) });
   }
   const rows = Math.max(a.rules.length, b.rules.length);
   for (let i = 0; i < rows; i++) {
     const cols = Math.max(a.rules[i]?.length ?? 0, b.rules[i]?.length ?? 0);
     for (let j = 0; j < cols; j++) {
       const ca = a.rules[i]?.[j], cb = b.rules[i]?.[j];
-      if (!ca || !cb) { out.push(`cell ${i + 1},${j + 1}: ${ca ? "removed" : "added"}`); continue; }
-      const parts = [];
-      if (ca.name !== cb.name) parts.push(`name ${ca.name} -> ${cb.name}`);
+      if (!ca || !cb) { out.push({ where: `cell ${i + 1},${j + 1}`, a: ca ? "present" : "absent", b: cb ? "present" : "absent" }); continue; }
+      if (ca.name !== cb.name) out.push({ where: `cell ${i + 1},${j + 1} name`, a: ca.name, b: cb.name });
       for (const ch of CHANNELS) for (const g of GAINS) {
-        if (ca[ch][g] !== cb[ch][g]) parts.push(`${ch}.${g} ${ca[ch][g]} -> ${cb[ch][g]}`);
+        if (ca[ch][g] !== cb[ch][g]) out.push({ where: `cell ${i + 1},${j + 1} (${ca.name}) ${ch}.${g}`, a: String(ca[ch][g]), b: String(cb[ch][g]) });
       }
-      if (parts.length) out.push(`cell ${i + 1},${j + 1} (${ca.name}): ${parts.join(", ")}`);
     }
   }
   return out;
+}
+
+/** The same, as "cell 3,3 (far-behind) angular.kp: 0.65 -> 0.6" lines (a's value first). */
+export function diffDocs(a, b) {
+  return diffRows(a, b).map((d) => `${d.where}: ${d.a} -> ${d.b}`);
 }

@@ -1,6 +1,8 @@
-// Teaching: the instructor's token (kept in sessionStorage: this browser tab only), the
-// instructor's panel (every live session, updated live; one watched read-only in the 3D view)
-// and the exercises with their checks. Added beside the page's own modules; it reaches the
+// Teaching: the instructor's token (kept in sessionStorage: this browser tab only, and only
+// once GET /api/whoami has accepted it: a wrong token changes nothing), the instructor's panel
+// (every live session, updated live; one watched read-only in the 3D view; shown when whoami
+// says this tab is the instructor, so a student's page never probes a 401) and the exercises
+// with their checks. Added beside the page's own modules; it reaches the
 // page's state through window.__lab (the session, the editor's draft).
 import { call, el, fmt } from "./api.js";
 
@@ -31,23 +33,53 @@ function lab() { return window.__lab || null; }
 
 // --- the token -------------------------------------------------------------------------
 
+/** The role of this tab: GET /api/whoami with the kept token (or `candidate`, before it is
+ * kept: that one request is the only one that carries it). */
+export async function whoami(candidate) {
+  const headers = candidate ? { Authorization: `Bearer ${candidate}` } : {};
+  const r = await pageFetch(new URL("api/whoami", document.baseURI), { headers: candidate ? headers : authHeaders() });
+  return r.ok ? r.json() : { role: "student", open: false, token: "none" };
+}
+
+function authHeaders() {
+  const t = token();
+  return t ? { Authorization: `Bearer ${t}` } : {};
+}
+
 function tokenForm(onChange) {
   const input = el("input", { id: "instructor-token", type: "password", size: "14",
     autocomplete: "off", placeholder: "instructor token", "aria-label": "Instructor token" });
-  const state = el("span", { id: "instructor-state", class: "teach-muted" });
-  const show = () => { state.textContent = token() ? "instructor" : ""; };
-  const use = el("button", { id: "instructor-use", type: "button", text: "Use", onclick: () => {
-    try { sessionStorage.setItem(TOKEN_KEY, input.value.trim()); } catch { /* private mode */ }
-    input.value = ""; show(); onChange();
+  const state = el("span", { id: "instructor-state", class: "teach-muted", role: "status" });
+  const show = (who, note = "") => {
+    state.classList.toggle("error", Boolean(note));
+    state.textContent = note || (who.open ? "" : who.role === "instructor" ? "instructor" : "");
+  };
+  const use = el("button", { id: "instructor-use", type: "button", text: "Use", onclick: async () => {
+    const candidate = input.value.trim();
+    if (!candidate) return;
+    const who = await whoami(candidate);
+    if (who.token !== "accepted") {
+      // Refused by the server before anything keeps or sends it: the tab's role is unchanged.
+      input.setAttribute("aria-invalid", "true");
+      show(who, "not the instructor's token: nothing changed");
+      return;
+    }
+    input.removeAttribute("aria-invalid");
+    try { sessionStorage.setItem(TOKEN_KEY, candidate); } catch { /* private mode */ }
+    input.value = "";
+    show(who);
+    onChange(who);
   } });
-  const forget = el("button", { id: "instructor-forget", type: "button", text: "Forget", onclick: () => {
+  const forget = el("button", { id: "instructor-forget", type: "button", text: "Forget", onclick: async () => {
     try { sessionStorage.removeItem(TOKEN_KEY); } catch { /* nothing kept */ }
-    show(); onChange();
+    const who = await whoami();
+    show(who);
+    onChange(who);
   } });
   input.addEventListener("keydown", (ev) => { if (ev.key === "Enter") use.click(); });
-  show();
-  return el("form", { class: "teach-token", onsubmit: (ev) => ev.preventDefault() },
-    el("label", {}, "Token ", input), use, forget, state);
+  input.addEventListener("input", () => { input.removeAttribute("aria-invalid"); state.textContent = ""; });
+  return { form: el("form", { class: "teach-token", onsubmit: (ev) => ev.preventDefault() },
+    el("label", {}, "Token ", input), use, forget, state), show };
 }
 
 // --- exercises ---------------------------------------------------------------------------
@@ -215,10 +247,22 @@ function install() {
   main.append(instructorRoot, exercisesRoot);
   const instructor = new Instructor(instructorRoot);
   const exercises = new Exercises(exercisesRoot);
-  document.querySelector(".bar").append(tokenForm(() => instructor.start()));
+  const role = (who) => {
+    window.__teach.role = who;
+    if (who.role === "instructor") instructor.start();
+    else { instructor.stop(); instructor.unwatch(); instructorRoot.hidden = true; }
+  };
+  const tokens = tokenForm(role);
+  document.querySelector(".bar").append(tokens.form);
+  window.__teach = { instructor, exercises, token, whoami, role: null };
   exercises.load();
-  instructor.start();
-  window.__teach = { instructor, exercises, token };
+  whoami().then((who) => {
+    if (who.token === "refused") { // a kept token the server no longer takes
+      try { sessionStorage.removeItem(TOKEN_KEY); } catch { /* nothing kept */ }
+    }
+    tokens.show(who);
+    role(who);
+  });
 }
 
 if (document.readyState === "loading") document.addEventListener("DOMContentLoaded", install);

@@ -225,11 +225,11 @@ def _values(data: dict[str, Any], key: str, field: str, default: list[float]) ->
 
 
 def _sweep(data: dict[str, Any]) -> dict[str, Any]:
-    from app.sweep import CHECKS, run_sweep
+    from app.sweep import CHECKS, DEFAULT_SCALES, DEFAULT_SPEEDS, run_sweep
 
     options, table, target, doc = _inputs(data, SWEEP_EXTRA)
-    scales = _values(data, "scales", "command_scale", [1, 2, 3, 4, 5, 6, 8])
-    speeds = _values(data, "speeds", "speed_max_m_s", [0.4, 0.6, 0.8, 1.0])
+    scales = _values(data, "scales", "command_scale", list(DEFAULT_SCALES))
+    speeds = _values(data, "speeds", "speed_max_m_s", list(DEFAULT_SPEEDS))
     try:
         cases = comparison_cases(options, table, target)  # a bad option before the grid runs
         work = len(scales) * len(speeds) * sum(int(c.n_steps or 0) for c in cases)

@@ -10,6 +10,7 @@ from fastapi import APIRouter, Response
 
 from app.labels import METRIC_ROWS
 from app.options import RunOptions
+from app.sweep import CHECKS, DEFAULT_SCALES, DEFAULT_SPEEDS
 from app.version import PROJECT_VERSION
 from sim.controllers import CONTROLLER_NAMES
 from sim.expert import GAIN_NAMES
@@ -34,6 +35,12 @@ def _options() -> dict[str, dict[str, Any]]:
     return out
 
 
+def _tune_defaults() -> dict[str, Any]:
+    from app.api.tune import TuneRequest
+
+    return TuneRequest().model_dump(mode="json")
+
+
 def meta_document() -> dict[str, Any]:
     return {
         "version": PROJECT_VERSION,
@@ -42,6 +49,14 @@ def meta_document() -> dict[str, Any]:
         "scenarios": list(BUILTIN),
         "metrics": [row.to_dict() for row in METRIC_ROWS],
         "options": _options(),
+        # `expertpid sweep`'s grid and the columns of its table (the checks, in its order).
+        # POST /api/tune's defaults (the Tune panel's first values).
+        "tune": _tune_defaults(),
+        "sweep": {
+            "scales": list(DEFAULT_SCALES),
+            "speeds": list(DEFAULT_SPEEDS),
+            "checks": list(CHECKS),
+        },
     }
 
 
