@@ -9,6 +9,11 @@ import { Editor } from "./editor.js";
 import { Plots } from "./plots.js";
 
 const $ = (id) => document.getElementById(id);
+// The page's forms are never submitted (Enter in a field must not reload the page); done here,
+// not with inline handlers, which the page's Content-Security-Policy does not allow.
+for (const form of document.querySelectorAll("form")) {
+  form.addEventListener("submit", (ev) => ev.preventDefault());
+}
 const STORE_KEY = "expertpid.session";
 const CSV_KEY = "expertpid.csv";
 const GUIDE_KEY = "expertpid.guide";
@@ -105,7 +110,7 @@ class Lab {
     this.plots.clear();
     this.sessionChanged(s);
     if (this.features?.viewer) $("viewer").src = href(s.viewer_url);
-    else $("viewer").srcdoc = "<p style='font:14px system-ui;padding:1em'>The 3D view is not installed on this server (viser).</p>";
+    else { $("viewer").hidden = true; $("viewer-missing").hidden = false; }
     $("csv").href = href(`/api/sessions/${s.id}/log.csv`);
     this.connect();
   }

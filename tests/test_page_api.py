@@ -5,9 +5,11 @@ bad input is a 4xx naming the field; the page and its assets are served by the a
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from collections.abc import Iterator
+from html.parser import HTMLParser
 from pathlib import Path
 from typing import Any
 
@@ -172,3 +174,43 @@ def test_the_page_and_its_assets_are_served(client: TestClient) -> None:
     vendor = "/static/vendor/uplot/"
     for asset in ("/static/app.js", vendor + "uPlot.esm.js", vendor + "LICENSE"):
         assert client.get(asset).status_code == 200, asset
+
+
+class _Inline(HTMLParser):
+    """What in an HTML page a Content-Security-Policy without 'unsafe-inline' refuses: a
+    script with a body, a style element, a style attribute, an on* handler attribute."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.found: list[str] = []
+        self._script = False
+
+    def handle_starttag(self, tag: str, attrs: list[tuple[str, str | None]]) -> None:
+        self._script = tag == "script"
+        if tag == "style":
+            self.found.append("<style>")
+        for name, _value in attrs:
+            if name == "style" or name.startswith("on"):
+                self.found.append(f"<{tag} {name}=...>")
+
+    def handle_data(self, data: str) -> None:
+        if self._script and data.strip():
+            self.found.append(f"<script> {data.strip()[:40]}")
+
+    def handle_endtag(self, tag: str) -> None:
+        self._script = False
+
+
+def test_the_page_has_no_inline_script_style_or_handler(client: TestClient) -> None:
+    found = _Inline()
+    found.feed(client.get("/").text)
+    assert found.found == []
+    # Nor do its scripts write any into the page (markup in strings, style attributes).
+    for script in sorted((ROOT / "static").glob("*.js")):
+        text = script.read_text()
+        for pattern in (
+            r"style\s*=\s*['\"]",
+            r"\bon[a-z]+\s*=\s*['\"]",
+            r"setAttribute\(\s*['\"](style|on)",
+        ):
+            assert not re.search(pattern, text), (script.name, pattern)
