@@ -31,20 +31,9 @@ _NAME = re.compile(r"[a-z][a-z0-9_-]{0,40}")
 _IMAGE = re.compile(r"[a-z0-9][a-z0-9_-]{0,60}\.png")
 _MD_LINK = re.compile(r'href="([a-z][a-z0-9_-]*)\.md(#[^"]*)?"')
 
-_STYLE = """
-body { font: 15px/1.5 system-ui, sans-serif; color: #1b1f24; max-width: 60em; margin: 0 auto;
-       padding: 12px 20px 40px; }
-nav { font-size: 13px; color: #5b6470; border-bottom: 1px solid #d5dae0; padding-bottom: 6px; }
-nav a { margin-right: 10px; }
-h1, h2, h3 { line-height: 1.25; } h3 { margin-top: 1.4em; }
-:target { background: #fff3c4; }
-code { background: #f0f3f7; padding: 0 3px; border-radius: 3px; font-size: 0.92em; }
-pre { background: #f6f7f9; border: 1px solid #d5dae0; padding: 8px; overflow: auto; }
-pre code { background: none; padding: 0; }
-table { border-collapse: collapse; margin: 8px 0; display: block; overflow-x: auto; }
-th, td { border: 1px solid #d5dae0; padding: 3px 8px; vertical-align: top; text-align: left; }
-img { max-width: 100%; border: 1px solid #d5dae0; }
-"""
+# markdown-it writes a table column's alignment as a style attribute, which a
+# Content-Security-Policy without 'unsafe-inline' refuses: a class instead (static/docs.css).
+_ALIGN = re.compile(r' style="text-align:(left|center|right)"')
 
 
 def doc_names() -> list[str]:
@@ -71,14 +60,15 @@ def _markdown() -> Any:
 def render_doc(name: str, text: str) -> str:
     """One docs page as a whole HTML document: links to a sibling page's .md go to its HTML
     page (anchor kept), the navigation names every page."""
-    rendered = _markdown().render(text)
+    rendered = _ALIGN.sub(r' class="align-\1"', _markdown().render(text))
     body = _MD_LINK.sub(lambda m: f'href="{m.group(1)}{m.group(2) or ""}"', rendered)
     title = next((line[2:].strip() for line in text.splitlines() if line.startswith("# ")), name)
     nav = " ".join(f'<a href="{n}">{n}</a>' for n in doc_names())
     return (
         '<!doctype html>\n<html lang="en">\n<head>\n<meta charset="utf-8">\n'
         '<meta name="viewport" content="width=device-width, initial-scale=1">\n'
-        f"<title>{html.escape(title)} - expertpid-lab</title>\n<style>{_STYLE}</style>\n"
+        f"<title>{html.escape(title)} - expertpid-lab</title>\n"
+        '<link rel="stylesheet" href="../static/docs.css">\n'
         f'</head>\n<body>\n<nav><a href="../">the lab</a> · docs: {nav} · '
         f'<a href="{name}.md">this page as Markdown</a></nav>\n<main>\n{body}</main>\n'
         "</body>\n</html>\n"
@@ -151,7 +141,7 @@ async def tune_report_html(job_id: str, request: Request) -> HTMLResponse:
     text = (job.report_dir / "README.md").read_text(encoding="utf-8")
     fragment = _REPORT_IMG.sub(
         lambda m: f'<img src="api/tune/{html.escape(job_id)}/report/{m.group(1)}"',
-        _markdown().render(text),
+        _ALIGN.sub(r' class="align-\1"', _markdown().render(text)),
     )
     return HTMLResponse(fragment, headers={"Cache-Control": "no-cache"})
 

@@ -202,9 +202,11 @@ class _Inline(HTMLParser):
 
 
 def test_the_page_has_no_inline_script_style_or_handler(client: TestClient) -> None:
-    found = _Inline()
-    found.feed(client.get("/").text)
-    assert found.found == []
+    # The page, and the docs' pages (a table's column alignment among what they render).
+    for url in ["/", *(f"/doc/{p.stem}" for p in sorted((ROOT / "docs").glob("*.md")))]:
+        found = _Inline()
+        found.feed(client.get(url).text)
+        assert found.found == [], url
     # Nor do its scripts write any into the page (markup in strings, style attributes).
     for script in sorted((ROOT / "static").glob("*.js")):
         text = script.read_text()

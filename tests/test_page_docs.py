@@ -16,6 +16,7 @@ from test_readme import anchors
 
 from app.labels import METRIC_ROWS
 from app.main import create_app
+from app.page import render_doc
 from app.settings import Settings
 
 TOKEN = "s3cret-token"
@@ -92,3 +93,10 @@ def test_whoami_is_200_for_everyone_with_the_role(tmp_path: Path) -> None:
             assert r.json() == {"role": role, "open": False, "token": token}, header
     with make_client(tmp_path, instructor_token=None) as c:
         assert c.get("/api/whoami").json() == {"role": "instructor", "open": True, "token": "none"}
+
+
+def test_a_tables_alignment_is_a_class_not_an_inline_style() -> None:
+    html = render_doc("x", "| n | value |\n|:--|--:|\n| a | 1 |\n")
+    assert "style=" not in html.split("</head>")[1]
+    assert '<td class="align-right">1</td>' in html and '<th class="align-left">n</th>' in html
+    assert '<link rel="stylesheet" href="../static/docs.css">' in html
