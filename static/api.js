@@ -46,7 +46,7 @@ export function download(name, blob) {
   document.body.append(a);
   a.click();
   a.remove();
-  setTimeout(() => URL.revokeObjectURL(a.href), 1000);
+  setTimeout(() => URL.revokeObjectURL(a.href), 60_000);  // a busy browser may start late
 }
 
 export function el(tag, attrs = {}, ...children) {
