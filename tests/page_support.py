@@ -41,6 +41,14 @@ def free_port() -> int:
 @contextmanager
 def served_app(data_dir: Path, **settings: Any) -> Iterator[str]:
     """The app served by uvicorn in a thread; yields its base URL."""
+    with serving(data_dir, **settings) as (base, _app):
+        yield base
+
+
+@contextmanager
+def serving(data_dir: Path, **settings: Any) -> Iterator[tuple[str, Any]]:
+    """The same, yielding the base URL and the app (its state: the live sessions, their 3D
+    views), for tests that look at the server's side of what the browser shows."""
     port = free_port()
     app = create_app(Settings(db_url=f"sqlite:///{data_dir / 'page.db'}", **settings))
     config = uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning")
@@ -53,10 +61,35 @@ def served_app(data_dir: Path, **settings: Any) -> Iterator[str]:
             raise RuntimeError("the server did not start")
         time.sleep(0.05)
     try:
-        yield f"http://127.0.0.1:{port}"
+        yield f"http://127.0.0.1:{port}", app
     finally:
         server.should_exit = True
         thread.join(15)
+
+
+def view_frame(page: Any) -> Any:
+    """The embedded 3D view's frame (viser's client in the #viewer iframe)."""
+    page.wait_for_function("document.getElementById('viewer').src.includes('/viser/')")
+    deadline = time.monotonic() + 60
+    while True:
+        frame = next((f for f in page.frames if "/viser/" in f.url), None)
+        if frame is not None:
+            return frame
+        if time.monotonic() > deadline:
+            raise AssertionError("the 3D view's frame did not load")
+        page.wait_for_timeout(100)
+
+
+def quiet_view(page: Any, log: PageLog) -> None:
+    """Unload the embedded 3D view (its frame to about:blank). Headless Chromium draws WebGL in
+    software, on the page's own thread's clock: a test that does not look at the view should not
+    wait behind it (on a loaded machine each of the page's answers can take seconds). What the
+    view's frame was still fetching is aborted by the unload, not failed: the log knows it."""
+    log.unloaded.update(f for f in page.frames if "/viser/" in f.url)
+    page.evaluate(
+        "(() => { const v = document.getElementById('viewer');"
+        " if (v.src !== 'about:blank') v.src = 'about:blank'; })()"
+    )
 
 
 class PageLog:
@@ -67,6 +100,7 @@ class PageLog:
         self.errors: list[str] = []
         self.rejected: list[str] = []  # Chromium's notes of 4xx answers the page handles
         self.urls: list[str] = []
+        self.unloaded: set[Any] = set()  # frames unloaded on purpose (quiet_view)
 
     def _console(self, m: Any) -> None:
         if m.type != "error":
@@ -76,10 +110,18 @@ class PageLog:
         else:
             self.errors.append(m.text)
 
+    def _failed(self, r: Any) -> None:
+        try:
+            aborted = r.failure == "net::ERR_ABORTED" and r.frame in self.unloaded
+        except Exception:  # a worker's request has no frame
+            aborted = False
+        if not aborted:
+            self.errors.append(f"failed: {r.url} ({r.failure})")
+
     def attach(self, page: Any) -> None:
         page.on("console", self._console)
         page.on("pageerror", lambda e: self.errors.append(f"page error: {e}"))
-        page.on("requestfailed", lambda r: self.errors.append(f"failed: {r.url}"))
+        page.on("requestfailed", self._failed)
         page.on("request", lambda r: self.urls.append(r.url))
 
     def foreign(self) -> list[str]:
@@ -104,7 +146,7 @@ def browser_page(width: int = 1280, height: int = 800) -> Iterator[tuple[Any, Pa
             context = browser.new_context(viewport={"width": width, "height": height},
                                           accept_downloads=True)  # fmt: skip
             page = context.new_page()
-            page.set_default_timeout(30_000)
+            page.set_default_timeout(90_000)  # a loaded machine: conditions, not times
             log = PageLog()
             log.attach(page)
             yield page, log
