@@ -69,7 +69,7 @@ def serving(data_dir: Path, **settings: Any) -> Iterator[tuple[str, Any]]:
 
 def view_frame(page: Any) -> Any:
     """The embedded 3D view's frame (viser's client in the #viewer iframe)."""
-    page.wait_for_function("document.getElementById('viewer').src.includes('/viser/')")
+    page.wait_for_function("() => document.getElementById('viewer').src.includes('/viser/')")
     deadline = time.monotonic() + 60
     while True:
         frame = next((f for f in page.frames if "/viser/" in f.url), None)
@@ -157,4 +157,4 @@ def browser_page(width: int = 1280, height: int = 800) -> Iterator[tuple[Any, Pa
 def open_lab(page: Any, base: str) -> None:
     """Load the page and wait until it has its session, its knowledge base and a frame."""
     page.goto(base + "/")
-    page.wait_for_function("window.__lab && window.__lab.ready && window.__lab.frames > 0")
+    page.wait_for_function("() => window.__lab && window.__lab.ready && window.__lab.frames > 0")

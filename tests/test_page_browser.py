@@ -146,7 +146,7 @@ def test_the_3d_view_shows_the_session_and_frames_the_chase(
     assert f"/viser/{js(page, 'window.__lab.session.id')}/" in frame.url
     # The scene's canvas (viser also keeps small helper canvases).
     frame.wait_for_function(
-        "[...document.querySelectorAll('canvas')].some(c => c.width > 300 && c.height > 200)"
+        "() => [...document.querySelectorAll('canvas')].some(c => c.width > 300 && c.height > 200)"
     )
     # A paused session at t = 0, and no mouse has moved: the view got the session's frame and
     # framed its two robots (the camera the browser reports looks at their middle).
@@ -168,18 +168,24 @@ def test_the_3d_view_shows_the_session_and_frames_the_chase(
         page.wait_for_timeout(100)
     assert view.follow
     assert _robots_in_view(page, app, frame) == []
-    # 10 s of the rear scenario: the camera followed, both robots are still in the picture.
+    # 10 s of the rear scenario (at 4x: the follow keeps up): both still in the picture.
+    page.fill("#speed", "4")
+    page.dispatch_event("#speed", "change")
+    page.wait_for_function("() => window.__lab.session.settings.real_time_factor === 4")
     page.click("#start")
-    page.wait_for_function("window.__lab.lastFrame.t >= 10", timeout=120_000)
+    page.wait_for_function("() => window.__lab.lastFrame.t >= 10", timeout=120_000)
     # The bar's Pause, its click dispatched: the page is busy drawing the running view.
     page.dispatch_event("#pause", "click")
-    page.wait_for_function("window.__lab.session.state === 'paused'")
+    page.wait_for_function("() => window.__lab.session.state === 'paused'")
     page.wait_for_timeout(1000)  # the browser reports its camera's last move
     assert _robots_in_view(page, app, frame) == []
     assert log.foreign() == []
-    # Back to t = 0 for the tests after this one.
+    # Back to t = 0 and real time for the tests after this one.
     page.dispatch_event("#reset", "click")
-    page.wait_for_function("window.__lab.session.t < 1")
+    page.wait_for_function("() => window.__lab.session.t < 1")
+    page.fill("#speed", "1")
+    page.dispatch_event("#speed", "change")
+    page.wait_for_function("() => window.__lab.session.settings.real_time_factor === 1")
 
 
 def test_nothing_is_clipped_from_1024x768_up_and_tab_walks_the_editor(
@@ -190,7 +196,7 @@ def test_nothing_is_clipped_from_1024x768_up_and_tab_walks_the_editor(
     # (no column clipped or scrolled away), from 1024x768 up.
     for width, height in ((1024, 768), (1280, 800), (1920, 1080)):
         page.set_viewport_size({"width": width, "height": height})
-        page.wait_for_function(f"window.innerWidth === {width}")
+        page.wait_for_function(f"() => window.innerWidth === {width}")
         assert js(page, "document.documentElement.scrollWidth") <= width
         wrap = js(
             page,
@@ -215,36 +221,36 @@ def test_a_rule_switch_is_marked_on_the_plot(lab: tuple[Any, Any, str]) -> None:
     page, log, _base = lab
     page.click("#start")
     # The rear scenario switches rules within its first two seconds (docs/paper.md).
-    page.wait_for_function("window.__lab.plots.switches.length > 0")
+    page.wait_for_function("() => window.__lab.plots.switches.length > 0")
     mark = js(page, "window.__lab.plots.switches[0]")
     names = [c["name"] for row in js(page, "window.__lab.editor.draft.rules") for c in row]
     assert mark["name"] in names
-    page.wait_for_function(f"window.__lab.charts.u.data[0].at(-1) > {mark['t']}")
+    page.wait_for_function(f"() => window.__lab.charts.u.data[0].at(-1) > {mark['t']}")
     t = js(page, "window.__lab.charts.u.data[0]")
     assert t[0] <= mark["t"] <= t[-1]  # on the plotted time axis
     assert js(page, "window.__lab.charts.u.data.length") == 5  # applied and unsmoothed
     # The cell in force is lit in the grid: the one of the newest frame's rule.
-    page.wait_for_function("""(() => {
+    page.wait_for_function("""() => {
         const r = window.__lab.lastFrame.rule.index, lit = document.querySelector('#grid td.lit');
-        return lit && lit.dataset.cell === `${Math.floor(r / 3)},${r % 3}`; })()""")
+        return lit && lit.dataset.cell === `${Math.floor(r / 3)},${r % 3}`; }""")
     assert log.errors == []
 
 
 def test_an_applied_gain_reaches_the_session_and_its_plot(lab: tuple[Any, Any, str]) -> None:
     page, log, base = lab
     page.select_option("#controller", "expert")  # no blending: the gains are the cell's own
-    page.wait_for_function("window.__lab.session.settings.controller === 'expert'")
+    page.wait_for_function("() => window.__lab.session.settings.controller === 'expert'")
     sid = js(page, "window.__lab.session.id")
     # From t = 0, so that the run does not reach its end (20 s) before the check.
     page.click("#reset")
-    page.wait_for_function("window.__lab.session.t < 1")
+    page.wait_for_function("() => window.__lab.session.t < 1")
     page.click("#start")
-    page.wait_for_function("window.__lab.session.state === 'running'")
+    page.wait_for_function("() => window.__lab.session.state === 'running'")
     for field in page.locator('#grid input[data-path$=".linear.kp"]').all():
         field.fill("0.77")
     page.click("#apply")
-    page.wait_for_function("window.__lab.lastFrame.gains.kp_l === 0.77")
-    page.wait_for_function("window.__lab.charts.gains.data[4].includes(0.77)")
+    page.wait_for_function("() => window.__lab.lastFrame.gains.kp_l === 0.77")
+    page.wait_for_function("() => window.__lab.charts.gains.data[4].includes(0.77)")
     session = httpx.get(f"{base}/api/sessions/{sid}").json()
     assert session["kb"]["sha256"]  # a draft is in force
     rows = httpx.get(f"{base}/api/sessions/{sid}/log.csv").text.strip().splitlines()
@@ -288,10 +294,10 @@ def test_a_value_refused_three_times_has_one_message_and_the_header_keeps_the_va
         page.dispatch_event(f'#grid input[data-path="{path}"]', "change")
         page.click("#apply")
         page.wait_for_function(
-            "document.getElementById('kb-status').textContent.startsWith('Not applied')"
+            "() => document.getElementById('kb-status').textContent.startsWith('Not applied')"
         )
         page.wait_for_function(
-            "document.querySelector('.problem[data-for=\"distance_thresholds_m\"]')"
+            "() => document.querySelector('.problem[data-for=\"distance_thresholds_m\"]')"
             f"?.textContent.includes('{bad} m')"
         )
     messages = js(
@@ -306,13 +312,13 @@ def test_a_value_refused_three_times_has_one_message_and_the_header_keeps_the_va
     assert ranges[0] == header and ranges[1].startswith(f"e_l ({valid}, ")
     page.fill(f'#grid input[data-path="{path}"]', valid)
     page.dispatch_event(f'#grid input[data-path="{path}"]', "change")
-    page.wait_for_function("document.querySelectorAll('.editor .problem').length === 0")
+    page.wait_for_function("() => document.querySelectorAll('.editor .problem').length === 0")
 
 
 def test_a_stale_save_shows_the_conflict_and_keeps_both(lab: tuple[Any, Any, str]) -> None:
     page, log, base = lab
     page.click("#kb-load")
-    page.wait_for_function("window.__lab.editor.etag !== null")
+    page.wait_for_function("() => window.__lab.editor.etag !== null")
     # Someone else saves a new version in between.
     current = httpx.get(f"{base}/api/kbs/default")
     theirs = current.json()
@@ -346,7 +352,7 @@ def test_a_stale_save_shows_the_conflict_and_keeps_both(lab: tuple[Any, Any, str
     assert stored["rules"][0][0]["linear"]["kd"] == 0.05
     assert js(page, "window.__lab.editor.draft.rules[0][0].linear.kd") == 0.06  # mine kept
     page.click("#conflict-copy")
-    page.wait_for_function("window.__lab.editor.kbId !== 'default'")
+    page.wait_for_function("() => window.__lab.editor.kbId !== 'default'")
     mine = httpx.get(f"{base}/api/kbs/{js(page, 'window.__lab.editor.kbId')}").json()
     assert mine["rules"][0][0]["linear"]["kd"] == 0.06
     assert log.errors == []
@@ -375,7 +381,9 @@ def test_compare_shows_every_figure_of_the_cli_and_links_its_definition(
     page, log, _base = lab
     assert js(page, "document.getElementById('compare-empty').hidden") is False  # says what comes
     page.click("#compare")
-    page.wait_for_function("document.querySelectorAll('#metrics tr[data-controller]').length === 3")
+    page.wait_for_function(
+        "() => document.querySelectorAll('#metrics tr[data-controller]').length === 3"
+    )
     assert js(page, "document.getElementById('compare-empty').hidden") is True
     body = js(page, "window.__lab.compare.request")
     shown = js(page, "window.__lab.compare.result.metrics")
@@ -434,7 +442,7 @@ def test_compare_shows_every_figure_of_the_cli_and_links_its_definition(
     page.fill("#sweep-scales", "2, 4")
     page.fill("#sweep-speeds", "0.6")
     page.click("#sweep")
-    page.wait_for_function("document.querySelectorAll('#sweep-table tr').length === 3")
+    page.wait_for_function("() => document.querySelectorAll('#sweep-table tr').length === 3")
     assert js(page, "window.__lab.compare.sweepRequest.scales") == [2, 4]
     assert js(page, "document.getElementById('compare-status').textContent").startswith(
         "rear, seed 0"
@@ -456,7 +464,7 @@ def test_a_tuning_job_from_the_page_ends_with_its_result_as_the_draft(
     page, log, base = lab
     page.select_option("#kb-select", "default")
     page.click("#kb-load")
-    page.wait_for_function("window.__lab.editor.kbId === 'default'")
+    page.wait_for_function("() => window.__lab.editor.kbId === 'default'")
     page.fill("#tune-budget", "6")
     page.fill("#tune-duration", "6")
     for name in js(page, "window.__lab.meta.scenarios"):
@@ -465,7 +473,7 @@ def test_a_tuning_job_from_the_page_ends_with_its_result_as_the_draft(
             box.click()
     page.click("#tune-start")
     page.wait_for_function(
-        "(window.__tune.job && window.__tune.done === window.__tune.job.id)"
+        "() => (window.__tune.job && window.__tune.done === window.__tune.job.id)"
         " || document.getElementById('tune-status').classList.contains('error')",
         timeout=180_000,
     )
@@ -480,7 +488,7 @@ def test_a_tuning_job_from_the_page_ends_with_its_result_as_the_draft(
     assert _gains(draft) == _gains(tuned)
     assert draft["distance_thresholds_m"] == tuned["distance_thresholds_m"]
     # Its report on the page: the tables and the figures.
-    page.wait_for_function("document.querySelectorAll('#tune-report img').length > 0")
+    page.wait_for_function("() => document.querySelectorAll('#tune-report img').length > 0")
     assert js(page, "document.querySelectorAll('#tune-report table').length") > 0
     src = js(page, "document.querySelector('#tune-report img').getAttribute('src')")
     assert httpx.get(f"{base}/{src}").headers["content-type"] == "image/png"
@@ -498,7 +506,7 @@ def test_versions_compare_and_restore(lab: tuple[Any, Any, str]) -> None:
     page.select_option("#kb-select", "default")
     page.click("#kb-load")
     page.wait_for_function(
-        "window.__lab.editor.kbId === 'default' && window.__lab.editor.version === 2"
+        "() => window.__lab.editor.kbId === 'default' && window.__lab.editor.version === 2"
     )
     page.click("#versions-panel summary")
     page.select_option("#version-select", "1")
@@ -508,7 +516,7 @@ def test_versions_compare_and_restore(lab: tuple[Any, Any, str]) -> None:
     assert "cell 3,3" in diff.inner_text() and "angular.kp" in diff.inner_text()
     v1 = httpx.get(f"{base}/api/kbs/default/versions/1").json()["document"]
     page.click("#version-restore")
-    page.wait_for_function("window.__lab.editor.version === 3")
+    page.wait_for_function("() => window.__lab.editor.version === 3")
     now = httpx.get(f"{base}/api/kbs/default").json()
     assert now["rules"] == v1["rules"]
     assert js(page, "window.__lab.editor.draft.rules") == v1["rules"]
@@ -526,7 +534,7 @@ def test_export_and_import_the_draft(lab: tuple[Any, Any, str], tmp_path: Path) 
     path = tmp_path / "imported.json"
     path.write_text(json.dumps(exported))
     page.set_input_files("#import", str(path))
-    page.wait_for_function("window.__lab.editor.draft.name === 'Imported'")
+    page.wait_for_function("() => window.__lab.editor.draft.name === 'Imported'")
     assert page.input_value('#grid input[data-path="rules[1][1].linear.kp"]') == "0.21"
     assert page.input_value("#kb-name") == "Imported"
     assert log.errors == []
@@ -539,10 +547,10 @@ def test_an_uploaded_csv_is_the_scenario_of_the_session_and_of_compare(
     path = tmp_path / "flight.csv"
     path.write_text("t,x,y\n0,1,0\n4,2,1\n8,2,3\n")
     page.set_input_files("#scenario-file", str(path))
-    page.wait_for_function("window.__lab.session.settings.scenario === 'flight.csv'")
+    page.wait_for_function("() => window.__lab.session.settings.scenario === 'flight.csv'")
     assert page.input_value("#scenario") == "csv"
     page.click("#compare")
-    page.wait_for_function("window.__lab.compare.result.scenario === 'flight.csv'")
+    page.wait_for_function("() => window.__lab.compare.result.scenario === 'flight.csv'")
     assert js(page, "window.__lab.compare.request.scenario_csv") == path.read_text()
     assert log.errors == []
 
@@ -551,12 +559,14 @@ def test_rows_and_columns_added_and_removed_apply_cleanly(lab: tuple[Any, Any, s
     page, log, base = lab
     page.select_option("#kb-select", "default")
     page.click("#kb-load")
-    page.wait_for_function("window.__lab.editor.kbId === 'default'")
+    page.wait_for_function("() => window.__lab.editor.kbId === 'default'")
     page.click("#add-row")
     page.click("#add-col")
     assert js(page, "document.querySelectorAll('#grid td').length") == 16
     page.click("#apply")
-    page.wait_for_function("document.getElementById('kb-status').textContent.startsWith('Applied')")
+    page.wait_for_function(
+        "() => document.getElementById('kb-status').textContent.startsWith('Applied')"
+    )
     sid = js(page, "window.__lab.session.id")
     first = httpx.get(f"{base}/api/sessions/{sid}").json()["kb"]["sha256"]
     assert first
@@ -565,6 +575,6 @@ def test_rows_and_columns_added_and_removed_apply_cleanly(lab: tuple[Any, Any, s
     assert js(page, "document.querySelectorAll('#grid td').length") == 9
     assert js(page, "window.__lab.editor.draft.distance_thresholds_m.length") == 2
     page.click("#apply")
-    page.wait_for_function(f"window.__lab.session.kb.sha256 !== '{first}'")
+    page.wait_for_function(f"() => window.__lab.session.kb.sha256 !== '{first}'")
     assert js(page, "document.getElementById('kb-status').textContent").startswith("Applied")
     assert log.errors == []

@@ -1,16 +1,19 @@
 """The page's small routes: docs/*.md as HTML pages with an anchor on every heading (so the
 metric links of Compare land on their definitions), raw Markdown beside them, nothing outside
-docs/ reachable; and GET /api/whoami, which answers 200 for everyone with the role."""
+docs/ reachable; GET /api/whoami, which answers 200 for everyone with the role; and the
+pictures README and the docs show are those scripts/screenshots takes, at its sizes."""
 
 from __future__ import annotations
 
 import re
+import struct
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
-from docs_support import DOCS
+from docs_support import DOCS, README, ROOT
 from fastapi.testclient import TestClient
 from test_readme import anchors
 
@@ -18,6 +21,9 @@ from app.labels import METRIC_ROWS
 from app.main import create_app
 from app.page import render_doc
 from app.settings import Settings
+
+sys.path.insert(0, str(ROOT / "scripts"))
+import screenshots  # scripts/screenshots.py: which pictures it takes
 
 TOKEN = "s3cret-token"
 
@@ -93,6 +99,30 @@ def test_whoami_is_200_for_everyone_with_the_role(tmp_path: Path) -> None:
             assert r.json() == {"role": role, "open": False, "token": token}, header
     with make_client(tmp_path, instructor_token=None) as c:
         assert c.get("/api/whoami").json() == {"role": "instructor", "open": True, "token": "none"}
+
+
+def _png_size(path: Path) -> tuple[int, int]:
+    head = path.read_bytes()[:24]
+    assert head[:8] == b"\x89PNG\r\n\x1a\n", f"{path.name} is not a PNG"
+    return struct.unpack(">II", head[16:24])
+
+
+def test_the_pictures_readme_and_the_docs_show_are_those_scripts_screenshots_takes() -> None:
+    shown = {
+        Path(m).name
+        for page in (README, *DOCS.glob("*.md"))
+        for m in re.findall(r"!\[[^\]]*\]\(([^)\s]+)\)", page.read_text(encoding="utf-8"))
+    }
+    assert shown, "no pictures"
+    assert shown <= set(screenshots.PICTURES), shown - set(screenshots.PICTURES)
+    assert {"page.png", "page-1024.png"} <= {
+        Path(m).name for m in re.findall(r"!\[[^\]]*\]\(([^)\s]+)\)", README.read_text())
+    }
+    for name in screenshots.PICTURES:
+        assert (DOCS / "img" / name).is_file(), name
+    # The whole window at the sizes the script names: the pictures are its, not older ones.
+    for name, size in screenshots.WINDOWS.items():
+        assert _png_size(DOCS / "img" / name) == size, name
 
 
 def test_a_tables_alignment_is_a_class_not_an_inline_style() -> None:

@@ -38,7 +38,7 @@ def student(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Any, Any
             lambda r: sent.append((r.method, r.url, r.headers.get("authorization", ""))),
         )
         open_lab(page, base)
-        page.wait_for_function("window.__teach && window.__teach.role !== null")
+        page.wait_for_function("() => window.__teach && window.__teach.role !== null")
         yield page, log, base, sent
 
 
@@ -61,7 +61,8 @@ def test_a_students_page_and_the_token_and_save_they_meet(
     page.fill("#instructor-token", "not-the-token")
     page.click("#instructor-use")
     page.wait_for_function(
-        "document.getElementById('instructor-state').textContent.includes('not the instructor')"
+        "() => document.getElementById('instructor-state').textContent"
+        ".includes('not the instructor')"
     )
     assert js(page, "sessionStorage.getItem('expertpid.instructorToken')") is None
     with_it = [u for _m, u, auth in sent if auth == "Bearer not-the-token"]
@@ -81,7 +82,9 @@ def test_a_students_page_and_the_token_and_save_they_meet(
     exported = json.loads(Path(download.value.path()).read_text())
     assert exported["rules"][0][0]["linear"]["kp"] == 0.33
     page.click("#refused-apply")
-    page.wait_for_function("document.getElementById('kb-status').textContent.startsWith('Applied')")
+    page.wait_for_function(
+        "() => document.getElementById('kb-status').textContent.startsWith('Applied')"
+    )
     sid = js(page, "window.__lab.session.id")
     assert httpx.get(f"{base}/api/sessions/{sid}").json()["kb"]["sha256"]
     assert box.is_hidden()
@@ -91,10 +94,12 @@ def test_a_students_page_and_the_token_and_save_they_meet(
     # The right token: the tab is the instructor's; the panel lists the live sessions.
     page.fill("#instructor-token", TOKEN)
     page.click("#instructor-use")
-    page.wait_for_function("window.__teach.role.role === 'instructor'")
+    page.wait_for_function("() => window.__teach.role.role === 'instructor'")
     assert js(page, "sessionStorage.getItem('expertpid.instructorToken')") == TOKEN
-    page.wait_for_function("!document.getElementById('instructor').hidden")
+    page.wait_for_function("() => !document.getElementById('instructor').hidden")
     page.click("#save")
-    page.wait_for_function("document.getElementById('kb-status').textContent.startsWith('Saved')")
+    page.wait_for_function(
+        "() => document.getElementById('kb-status').textContent.startsWith('Saved')"
+    )
     assert httpx.get(f"{base}/api/kbs/default").json()["version"] == 2
     assert log.errors == []

@@ -28,7 +28,8 @@ from app.live.view import SceneView
 from app.live.viewer import viewer_router
 
 SCREENSHOT_ENV = "EXPERTPID_VIEWER_SCREENSHOT"
-"""If set, the test also saves its screenshot to this path (how docs/img/viewer.png was made)."""
+"""If set, the test also saves its screenshot to this path (of the fake scene; docs' pictures
+are scripts/screenshots' own, from real sessions)."""
 
 pytestmark = [
     pytest.mark.slow,
