@@ -41,7 +41,13 @@ __all__ = [
 MAX_BENCH_SCENARIOS = 100_000
 
 
+def _csv(values: tuple[float, ...]) -> str:
+    return ",".join(f"{v:g}" for v in values)
+
+
 def build_parser() -> argparse.ArgumentParser:
+    from app.sweep import DEFAULT_SCALES, DEFAULT_SPEEDS
+
     parser = argparse.ArgumentParser(
         prog="expertpid",
         description="UGV tracking a UAV with an expert PID whose gains come from a knowledge base.",
@@ -79,15 +85,15 @@ def build_parser() -> argparse.ArgumentParser:
     add_run_options(sweep, exclude=("controller",))
     sweep.add_argument(
         "--scales",
-        default="1,2,3,4,5,6,8",
+        default=_csv(DEFAULT_SCALES),
         metavar="K,K,..",
-        help="command scales (default 1,2,3,4,5,6,8)",
+        help=f"command scales (default {_csv(DEFAULT_SCALES)})",
     )
     sweep.add_argument(
         "--speeds",
-        default="0.4,0.6,0.8,1.0",
+        default=_csv(DEFAULT_SPEEDS),
         metavar="V,V,..",
-        help="speed limits in m/s (default 0.4,0.6,0.8,1.0)",
+        help=f"speed limits in m/s (default {_csv(DEFAULT_SPEEDS)})",
     )
     sweep.add_argument("--json", action="store_true")
     sweep.set_defaults(handler=_sweep)
@@ -118,7 +124,20 @@ def build_parser() -> argparse.ArgumentParser:
     from app.tune.command import add_parser as add_tune_parser
 
     add_tune_parser(sub, add_run_options, whole)
+    # `--scenari rear` is an unknown flag, not `--scenario` (argparse's abbreviations, off).
+    for each in _parsers(parser):
+        each.allow_abbrev = False
     return parser
+
+
+def _parsers(parser: argparse.ArgumentParser) -> list[argparse.ArgumentParser]:
+    """The parser and every subcommand's parser under it."""
+    out = [parser]
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for child in dict.fromkeys(action.choices.values()):
+                out += _parsers(child)
+    return out
 
 
 def _inputs(args: argparse.Namespace, options: RunOptions) -> tuple[Any, Any]:
@@ -279,7 +298,12 @@ def _serve(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(join_negative_lists(sys.argv[1:] if argv is None else argv))
+    args, unknown = parser.parse_known_args(
+        join_negative_lists(sys.argv[1:] if argv is None else argv)
+    )
+    if unknown:  # told with the subcommand's usage, not the top level's
+        sub = next(p for p in _parsers(parser) if p.prog == f"{parser.prog} {args.command}")
+        sub.error(f"unrecognized arguments: {' '.join(unknown)}")
     try:
         return int(args.handler(args))
     except CliError as exc:
