@@ -157,7 +157,8 @@ class Publisher:
             if view is not None and not view.has_clients:
                 self._drawn.pop(sid, None)  # a browser that comes gets a frame at once
                 view = None
-            if view is not None and self._drawn.get(sid) == v.version:
+            # A browser that just opened the view gets a frame even from a paused session.
+            if view is not None and self._drawn.get(sid) == v.version and not view.wants_frame:
                 view = None
             if to_telemetry or view is not None:
                 due.append((v, to_telemetry, view))

@@ -61,6 +61,14 @@ class ViewFeeder:
             return False
 
     @property
+    def wants_frame(self) -> bool:
+        """A browser connected since the last frame drawn (app.live.view.SceneView)."""
+        try:
+            return bool(getattr(self.view, "wants_frame", False))
+        except Exception:
+            return False
+
+    @property
     def port(self) -> int:
         return int(self.view.port)
 
