@@ -41,7 +41,7 @@ def _free_port() -> int:
 
 
 class Server:
-    def __init__(self, dt_s: float, data: Path) -> None:
+    def __init__(self, dt_s: float, data: Path, **env_extra: str) -> None:
         self.port = _free_port()
         env = {k: v for k, v in os.environ.items() if not k.startswith("EXPERTPID_")}
         env.update(
@@ -49,11 +49,14 @@ class Server:
             EXPERTPID_SCENE_VIEW="false", EXPERTPID_SESSION_IDLE_S="3600",
             EXPERTPID_LOG_LEVEL="warning", EXPERTPID_DB_URL=f"sqlite:///{data / 'bench.db'}",
         )  # fmt: skip
+        env.update(env_extra)
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "app.cli", "serve", "--port", str(self.port)], env=env
         )
         self.url = f"http://127.0.0.1:{self.port}"
-        self.http = httpx.Client(base_url=self.url, timeout=30)
+        token = env_extra.get("EXPERTPID_INSTRUCTOR_TOKEN")
+        headers = {"Authorization": f"Bearer {token}"} if token else {}
+        self.http = httpx.Client(base_url=self.url, timeout=30, headers=headers)
         deadline = time.monotonic() + 120
         while True:
             try:
@@ -160,7 +163,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--window", type=float, default=10.0, help="seconds measured per point")
     p.add_argument("--telemetry-seconds", type=float, default=20.0)
     p.add_argument("--json", action="store_true")
+    p.add_argument(
+        "--soak",
+        type=float,
+        metavar="MINUTES",
+        help="instead: 60 sessions (20 with a 3D view) watched for MINUTES",
+    )
+    p.add_argument(
+        "--attack",
+        action="store_true",
+        help="with --soak: an attacker runs each attack of issue 14 in turn",
+    )
     args = p.parse_args(argv)
+    if args.soak is not None:
+        return _soak(args.soak, args.attack, args.json)
     counts = [int(v) for v in args.sessions.split(",")]
     report: dict[str, Any] = {"ticks": [], "telemetry": None}
     with tempfile.TemporaryDirectory(prefix="bench-live-") as tmp:
@@ -197,6 +213,26 @@ def main(argv: list[str] | None = None) -> int:
                 server.stop()
     if args.json:
         print(json.dumps(report, indent=2))
+    return 0
+
+
+def _soak(minutes: float, attack: bool, as_json: bool) -> int:
+    from bench_live_soak import print_soak, soak
+
+    with tempfile.TemporaryDirectory(prefix="bench-live-") as tmp:
+        # The victims' sessions are made with the instructor's token (exempt from the
+        # per-client quotas: the 60 sessions stand for 60 students); the attacker has none.
+        server = Server(0.02, Path(tmp), EXPERTPID_SCENE_VIEW="true",
+                        EXPERTPID_MAX_SESSIONS="128",
+                        EXPERTPID_INSTRUCTOR_TOKEN="bench-live-instructor")  # fmt: skip
+        try:
+            report = soak(server, minutes, attack)
+        finally:
+            server.stop()
+    if as_json:
+        print(json.dumps(report, indent=2))
+    else:
+        print_soak(report)
     return 0
 
 
