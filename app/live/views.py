@@ -2,7 +2,8 @@
 
 Each view (`app.live.view.SceneView`, a viser server of its own) is fed by a `ViewFeeder`:
 a thread of its own that draws the newest frame the publisher offered (drawings start at
-least 0.9 period apart). A frame offered while the previous one is not drawn yet replaces
+least 0.9 period apart, further when all views together would take more than their share
+of the interpreter, `VIEWS_SHARE`). A frame offered while the previous one is not drawn yet replaces
 it (a view that falls behind drops frames, it never queues them), so a slow view, or one
 whose drawing blocks, delays only its own thread. `Views` starts a session's view when it is
 first asked for (in the caller's worker thread, a few at a time: starting a viser server
@@ -31,13 +32,40 @@ STOP_WAIT_S = 2.0
 """How long stopping a view waits for its feeder's thread."""
 
 
+VIEWS_SHARE = 0.25
+"""The interpreter time all 3D views together may take: a quarter of one core. Drawing a
+frame is Python (viser's scene and camera updates, about a millisecond) that holds the
+interpreter's lock the tick needs; when the views' drawings would take more, each view is
+decimated to its share (20 views at 1 ms a frame: about 12 frames a second each)."""
+
+
+class DrawBudget:
+    """The views' shared budget: each feeder's drawing cost (CPU seconds of its thread per
+    frame, smoothed) and how many views draw; a view's interval between drawings is at least
+    cost x views / share. O(1), any thread."""
+
+    def __init__(self, share: float = VIEWS_SHARE) -> None:
+        self.share = share
+        self.views = 0
+        self._lock = threading.Lock()
+
+    def count(self, change: int) -> None:
+        with self._lock:
+            self.views += change
+
+    def interval_s(self, cost_s: float) -> float:
+        return cost_s * max(1, self.views) / self.share
+
+
 class ViewFeeder:
     """Feeds one SceneView from its own thread: the newest frame, the settings and the rule
     regions as they change. offer* may be called from any thread; each is O(1)."""
 
-    def __init__(self, view: Any, period_s: float) -> None:
+    def __init__(self, view: Any, period_s: float, budget: DrawBudget | None = None) -> None:
         self.view = view
         self.period_s = period_s
+        self.budget = budget or DrawBudget()
+        self.cost_s = 0.0  # CPU seconds of a drawing, smoothed
         self._lock = threading.Lock()  # around the three slots below: pointer swaps only
         self._frame: dict[str, Any] | None = None
         self._settings: LiveSettings | None = None
@@ -91,6 +119,7 @@ class ViewFeeder:
         self._wake.set()
 
     def start(self) -> None:
+        self.budget.count(+1)
         self._thread = threading.Thread(
             target=self._run, name=f"expertpid-view-{self.session_id}", daemon=True
         )
@@ -99,6 +128,8 @@ class ViewFeeder:
     def stop(self) -> None:
         """Stop feeding and stop the view's server (waits a moment for a drawing in flight;
         a view stuck in one is left to its daemon thread)."""
+        if not self._stop.is_set() and self._thread is not None:
+            self.budget.count(-1)
         self._stop.set()
         self._wake.set()
         if self._thread is not None and self._thread is not threading.current_thread():
@@ -116,7 +147,8 @@ class ViewFeeder:
         # rate in whole ticks (at 30 Hz and 20 ms: 40, 20, 40, ... ms apart); drawn 30, 40,
         # 30, ... ms apart, each is drawn (a burst of offers is decimated), and viser, which
         # keeps only the newest pose of a node that its sending has not taken yet, loses one
-        # only when its thread is some 13 ms late, not 3 ms as at 20 ms apart.
+        # only when its thread is some 13 ms late, not 3 ms as at 20 ms apart. Further apart
+        # when the views' drawings would take more than their share (DrawBudget).
         next_at = 0.0
         while not self._stop.is_set():
             self._wake.wait(1.0)
@@ -126,7 +158,7 @@ class ViewFeeder:
             if wait > 0:
                 self._stop.wait(wait)  # frames offered meanwhile replace each other
             self._wake.clear()
-            next_at = time.monotonic() + 0.9 * self.period_s
+            began, cpu = time.monotonic(), time.thread_time()
             with self._lock:
                 frame, self._frame = self._frame, None
                 settings, self._settings = self._settings, None
@@ -148,6 +180,9 @@ class ViewFeeder:
                     self.drawn += 1
             except Exception:
                 log.exception("the 3D view of session %s failed to update", self.session_id)
+            if frame is not None:
+                self.cost_s += 0.2 * (time.thread_time() - cpu - self.cost_s)
+            next_at = began + max(0.9 * self.period_s, self.budget.interval_s(self.cost_s))
 
 
 class Views:
@@ -165,6 +200,7 @@ class Views:
         self.on_command = on_command
         self.period_s = period_s
         self._starts = threading.BoundedSemaphore(STARTS_AT_ONCE)
+        self.budget = DrawBudget()
         self.started = 0
 
     def ensure(self, rec: SessionRecord) -> ViewFeeder:
@@ -188,7 +224,7 @@ class Views:
                 self.started += 1
             finally:
                 self._starts.release()
-            feeder = ViewFeeder(view, self.period_s)
+            feeder = ViewFeeder(view, self.period_s, self.budget)
             feeder.start()
             feeder.offer_rules(rec.settings.kb)
             feeder.offer_settings(rec.settings)
