@@ -318,10 +318,12 @@ def parses(monkeypatch: pytest.MonkeyPatch) -> list[str]:
 
 def upload(client: WireClient, content: bytes, declared: int | None = None,
            transfer: str = "t1", parts: int | None = None) -> None:  # fmt: skip
-    """Send a file to the view's "Scenario from CSV" as viser's client does (512 KiB parts)."""
+    """Send a file as viser's client does (512 KiB parts), to a GUI input of the view (the
+    panel's "Fit" button: the view has no upload button, but a client may send one anyway,
+    and viser buffers an upload to any input)."""
     from viser import _messages as msgs
 
-    uuid = _gui_uuid(client, "Scenario from CSV")
+    uuid = _gui_uuid(client, "Fit")
     size = len(content) if declared is None else declared
     chunk = 512 * 1024
     count = max(1, -(-len(content) // chunk))
@@ -356,15 +358,13 @@ def test_a_33_mb_csv_through_the_3d_view_is_refused_by_size_and_never_reaches_th
             refusals = [r.getMessage() for r in caplog.records if "refused" in r.getMessage()]
             assert len(refusals) == 1 and len(refusals[0]) < 200, refusals
             assert f"{len(big)} bytes declared" in refusals[0]
-            # A CSV within the cap becomes the scenario: parsed in a worker thread.
+            # A file within the cap is passed on to viser whole, and its share given back.
             upload(client, b"t,x,y,z\n0,1,0,2\n5,3,3,2\n", transfer="t2")
-            wait_until(
-                lambda: (
-                    http.get(f"/api/sessions/{sid}").json()["settings"]["scenario"] == "flight.csv"
-                ),
-                "the small upload to become the scenario",
+            wait_until(lambda: srv.app.state.upload_budget.in_flight == 0, "the share back")
+            assert [r.getMessage() for r in caplog.records if "refused" in r.getMessage()] == (
+                refusals
             )
-            assert len(parses) == 1 and parses[0].startswith("expertpid-prep")
+            assert parses == []  # the view has no upload button: nothing becomes a scenario
         finally:
             client.close()
 
