@@ -6,7 +6,7 @@ telemetry client, 20 of them a 3D-view client too (viser's wire format, as a bro
 `--attack`, a second client (its own process, its own address 127.0.0.2) runs each attack of
 issue 14 in turn, again and again, for the whole soak:
 
-- `csv`: a 33 MB CSV through a 3D view's "Scenario from CSV" (refused by its declared size);
+- `csv`: a 33 MB CSV sent through a 3D view (refused by its declared size);
 - `views`: 40 more 3D views (the instructor's read-only watch of 40 victims), each drawn;
 - `downloads`: 20 downloads of a victim's `log.mcap` at once, again and again;
 - `websockets`: 1,000 websockets opened and held (its share is 200; the rest are refused);
@@ -130,22 +130,55 @@ def _in_window(times: list[float], start: float, until: float) -> int:
     return int(np.count_nonzero((a >= start) & (a < until)))
 
 
-async def _victims(url: str, sids: list[str], start: float, until: float) -> dict[str, Any]:
+def _clients(kind: str, url: str, sids: list[str], start: float, until: float, out: Any) -> None:
+    """One process of the victims' clients (kind "telemetry", "view" or "health"): what they
+    counted in out."""
     ws = url.replace("http://", "ws://")
-    telemetry: list[list[float]] = [[] for _ in sids]
-    views: list[list[float]] = [[] for _ in sids[:VIEWS]]
-    health: list[float] = []
-    tasks = [_telemetry(f"{ws}/api/sessions/{s}/telemetry", until, telemetry[i])
-             for i, s in enumerate(sids)]  # fmt: skip
-    tasks += [_view(f"{ws}/viser/{s}", until, views[i]) for i, s in enumerate(sids[:VIEWS])]
-    ends = await asyncio.gather(*tasks, _health(url, until, health))
+
+    async def run() -> dict[str, Any]:
+        if kind == "health":
+            took: list[float] = []
+            await _health(url, until, took)
+            return {"health": took}
+        times: list[list[float]] = [[] for _ in sids]
+        if kind == "telemetry":
+            urls = [f"{ws}/api/sessions/{s}/telemetry" for s in sids]
+            ends = await asyncio.gather(*[_telemetry(u, until, times[i])
+                                          for i, u in enumerate(urls)])  # fmt: skip
+        else:
+            ends = await asyncio.gather(*[_view(f"{ws}/viser/{s}", until, times[i])
+                                          for i, s in enumerate(sids)])  # fmt: skip
+        return {"delivered": sum(_in_window(t, start, until) for t in times),
+                "cut": [e for e in ends if e is not None]}  # fmt: skip
+
+    out.put((kind, asyncio.run(run())))
+
+
+def _victims(url: str, sids: list[str], start: float, until: float) -> dict[str, Any]:
+    """The victims' clients, each kind in processes of their own (two for telemetry), so that
+    what they count is not their own interpreter's backlog."""
+    ctx = multiprocessing.get_context("spawn")
+    out = ctx.Queue()
+    half = len(sids) // 2
+    jobs = [("telemetry", sids[:half]), ("telemetry", sids[half:]), ("view", sids[:VIEWS]),
+            ("health", [])]  # fmt: skip
+    procs = [ctx.Process(target=_clients, args=(kind, url, group, start, until, out))
+             for kind, group in jobs]  # fmt: skip
+    for p in procs:
+        p.start()
+    got = [out.get(timeout=until - time.time() + 120) for _ in procs]
+    for p in procs:
+        p.join(30)
+    tel = [r for kind, r in got if kind == "telemetry"]
+    view = next(r for kind, r in got if kind == "view")
+    health = next(r for kind, r in got if kind == "health")["health"]
     seconds = until - start
     return {
-        "telemetry_delivered": sum(_in_window(t, start, until) for t in telemetry),
+        "telemetry_delivered": sum(r["delivered"] for r in tel),
         "telemetry_expected": round(len(sids) * RATE_HZ * seconds),
-        "view_delivered": sum(_in_window(v, start, until) for v in views),
-        "view_expected": round(len(views) * RATE_HZ * seconds),
-        "cut": [e for e in ends[:-1] if e is not None],
+        "view_delivered": view["delivered"],
+        "view_expected": round(min(VIEWS, len(sids)) * RATE_HZ * seconds),
+        "cut": [c for r in [*tel, view] for c in r["cut"]],
         "health_ms": {
             q: float(np.percentile(health, p)) * 1e3 if health else float("nan")
             for q, p in (("p50", 50), ("p99", 99), ("max", 100))
@@ -194,7 +227,7 @@ async def _upload(url: str, size: int, send: int, hold_s: float) -> str:
         async with websockets.connect(url, subprotocols=[SUBPROTOCOL], max_size=None,
                                       open_timeout=30) as ws:  # fmt: skip
             await ws.send(CAMERA)
-            uuid = await _gui_uuid(ws, "Scenario from CSV")
+            uuid = await _gui_uuid(ws, "Fit")  # an input of the view: viser buffers to any
             transfer = base64.b16encode(os.urandom(8)).decode()
             chunk = 512 * 1024
             count = max(1, -(-size // chunk))
@@ -306,7 +339,7 @@ def soak(server: Any, minutes: float, attack: bool) -> dict[str, Any]:
     for sid in server.sessions[:VIEWS]:
         server.http.get(f"/viser/{sid}/").raise_for_status()  # their views started
     time.sleep(3.0)
-    start = time.time() + 5.0  # all connected by then: frames counted from here
+    start = time.time() + 15.0  # the clients' processes started and connected by then
     until = start + minutes * 60.0
     reports: Any = None
     proc = None
@@ -318,14 +351,17 @@ def soak(server: Any, minutes: float, attack: bool) -> dict[str, Any]:
     rss0, cpu0 = rss_mb(server.proc.pid), None
     from bench_live import _cpu_s
 
-    async def run() -> dict[str, Any]:
+    def cpu_at_start() -> None:
         nonlocal cpu0
-        task = asyncio.create_task(_victims(server.url, server.sessions, start, until))
-        await asyncio.sleep(max(0.0, start - time.time()))
+        time.sleep(max(0.0, start - time.time()))
         cpu0 = _cpu_s(server.proc.pid)
-        return await task
 
-    out = asyncio.run(run())
+    import threading
+
+    at_start = threading.Thread(target=cpu_at_start)
+    at_start.start()
+    out = _victims(server.url, server.sessions, start, until)
+    at_start.join()
     assert cpu0 is not None
     cpu = (_cpu_s(server.proc.pid) - cpu0) / (time.time() - start)
     stats = server.http.get("/api/live/stats", params={"window_s": minutes * 60.0}).json()
