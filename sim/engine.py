@@ -22,11 +22,11 @@ import numpy as np
 
 from sim import layout as L
 from sim.controllers import ControllerSpec
-from sim.expert import RuleTable
+from sim.expert import RuleTable, wrap_angle
 from sim.kernel import CHUNK_ROBOTS, World, advance_parallel, advance_serial, plan
 from sim.metrics import METRIC_COLUMNS, MetricParams, Metrics, finalize, finalize_array
 from sim.metrics import initial as initial_metrics
-from sim.target import TGT_HOLD, TGT_TABLE, TargetSpec, hold
+from sim.target import MAX_ABS_COORD_M, TGT_HOLD, TGT_TABLE, TargetSpec, hold
 from sim.vehicle import VehicleParams
 
 DEFAULT_DT_S = 0.02  # 50 Hz control period
@@ -462,6 +462,20 @@ class Pool:
             self.fp[slot, L.P_TGT0 : L.P_TGT0 + 2] = tgt.params
         else:
             self.set_target(slot, hold(x_m, y_m))
+
+    def set_pose(self, slot: int, x_m: float, y_m: float, yaw_rad: float) -> None:
+        """Put the robot at (x, y) [m] with heading yaw [rad] before the next step, and take
+        that as its measured pose (a pose measured outside, e.g. by motion capture on a real
+        robot). O(1); the controller's state, the wheel speeds and the clock carry on."""
+        self._case(slot)
+        if not (math.isfinite(x_m) and math.isfinite(y_m) and math.isfinite(yaw_rad)):
+            raise ValueError("a robot's pose must be finite")
+        if max(abs(x_m), abs(y_m)) > MAX_ABS_COORD_M:
+            raise ValueError(f"a robot's position must be within +-{MAX_ABS_COORD_M:g} m")
+        yaw = wrap_angle(float(yaw_rad))
+        st = self.state[slot]
+        st[L.S_X], st[L.S_Y], st[L.S_YAW] = x_m, y_m, yaw
+        st[L.S_MX], st[L.S_MY], st[L.S_MYAW] = x_m, y_m, yaw
 
     # --- stepping -------------------------------------------------------------------------
 
