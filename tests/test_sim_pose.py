@@ -79,6 +79,6 @@ def test_a_pose_that_is_not_finite_or_out_of_range_is_refused(pose):
     pool = Pool(capacity=1)
     slot = pool.add(Case(target.rear(), C.expert_smooth(TABLE), duration_s=math.inf))
     before = pool.state[slot].copy()
-    with pytest.raises(ValueError, match="pose|position"):
+    with pytest.raises(ValueError, match=r"pose|position"):
         pool.set_pose(slot, *pose)
     np.testing.assert_array_equal(pool.state[slot], before)
