@@ -14,6 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from app.access import INSTRUCTOR_RESPONSES, InstructorOnly
 from app.api.kbs import _document_from_body, _parse_json_body, off_the_loop
 from app.errors import BODY_RESPONSES, COMMON_RESPONSES, ApiError, Problem, problem_response
+from app.flights import MAX_UPLOAD_INFLATED_BYTES, parse_flight
 from app.live.runlog import write_csv, write_mcap
 from app.live.sessions import (
     MAX_RTF,
@@ -34,7 +35,7 @@ from app.version import PROJECT_VERSION
 from kb.document import KnowledgeBaseDocument, default_document, error_location
 from kb.store import DEFAULT_KB_ID, KnowledgeBaseStore, NotFound
 from sim import layout as L
-from sim.target import ScenarioError, parse_trajectory_csv
+from sim.target import ScenarioError
 
 ID_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
 MAX_CSV_BYTES = 8 * 1024 * 1024
@@ -458,12 +459,15 @@ async def put_session_kb(session_id: str, m: Manager, request: Request) -> Sessi
 
 @router.put(
     "/{session_id}/scenario",
-    summary="Upload a recorded UAV trajectory (CSV) as the scenario",
+    summary="Upload a recorded UAV trajectory (CSV, or a ROS 2 bag in MCAP) as the scenario",
     responses={**NOT_FOUND, **BODY_RESPONSES},
     openapi_extra={
         "requestBody": {
             "required": True,
-            "content": {"text/csv": {"schema": {"type": "string"}, "example": "t,x,y\n0,1,0\n"}},
+            "content": {
+                "text/csv": {"schema": {"type": "string"}, "example": "t,x,y\n0,1,0\n"},
+                "application/octet-stream": {"schema": {"type": "string", "format": "binary"}},
+            },
         }
     },
 )
@@ -472,18 +476,23 @@ async def put_session_scenario(
     m: Manager,
     request: Request,
     name: Annotated[
-        str, Query(pattern=r"^[A-Za-z0-9_.-]{1,64}\.csv$", description="the file's name")
+        str,
+        Query(pattern=r"^[A-Za-z0-9_.-]{1,64}\.(csv|mcap)$", description="the file's name"),
     ] = "upload.csv",
+    topic: Annotated[
+        str | None,
+        Query(pattern=r"^/?[A-Za-z0-9_/~]{1,256}$", description="a bag's flight topic"),
+    ] = None,
 ) -> SessionRead:
-    """The body is the CSV as `expertpid run --scenario FILE.csv` reads it (t,x,y[,z])."""
+    """The body is the CSV as `expertpid run --scenario FILE.csv` reads it (t,x,y[,z]), or a
+    ROS 2 bag (name ending .mcap) whose `topic` (default /uav/pose, or its only pose topic:
+    PoseStamped or Odometry) is the flight, as `--scenario FILE.mcap --topic T` reads it."""
     _session(m, session_id)
     raw = await request.body()
     try:
-        text = raw.decode("utf-8-sig")
-    except UnicodeDecodeError:
-        raise ApiError(422, [f"{name}: not a CSV file (not UTF-8 text)"]) from None
-    try:
-        target = await to_thread.run_sync(lambda: parse_trajectory_csv(text, name))
+        target = await to_thread.run_sync(
+            lambda: parse_flight(raw, name, topic, MAX_UPLOAD_INFLATED_BYTES)
+        )
     except ScenarioError as exc:
         raise ApiError(422, [str(exc)]) from None
     try:
@@ -570,11 +579,29 @@ async def log_csv(session_id: str, m: Manager) -> Response:
     responses={**NOT_FOUND, 200: {"content": {"application/octet-stream": {}}}},
     response_class=Response,
 )
-async def log_mcap(session_id: str, m: Manager) -> Response:
+async def log_mcap(
+    session_id: str,
+    m: Manager,
+    profile: Annotated[
+        str,
+        Query(
+            pattern="^(json|ros2)$",
+            description="json: JSON channels with JSON schemas; ros2: a ROS 2 bag "
+            "(PoseStamped, Twist, DiagnosticArray, CDR with their .msg schemas)",
+        ),
+    ] = "json",
+) -> Response:
     s = _session(m, session_id)
     with m.lock:
         rows, names = s.log.rows(), list(s.log.names)
         meta = _provenance(m, s)
+    if profile == "ros2":
+        from app.ros2.bags import write_runlog
+
+        vehicle = s.options.to_run_spec().vehicle
+        data = await to_thread.run_sync(lambda: write_runlog(rows, names, meta, vehicle))
+        headers = _log_headers(m, s, rows, "mcap")
+        return Response(data, media_type="application/octet-stream", headers=headers)
     data = await to_thread.run_sync(lambda: write_mcap(rows, names, meta))
     return Response(
         data, media_type="application/octet-stream", headers=_log_headers(m, s, rows, "mcap")

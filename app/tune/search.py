@@ -22,12 +22,13 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from app.flights import resolve_scenario
 from app.tune.objective import TERMS, Weights, case_terms, score
 from sim.controllers import TRADITIONAL_GAINS
 from sim.engine import Case, GainEvaluator
 from sim.expert import RuleTable
 from sim.scenarios import RunSpec, build_case
-from sim.target import BUILTIN, resolve
+from sim.target import BUILTIN
 
 __all__ = [
     "MAX_BUDGET",
@@ -74,9 +75,10 @@ class TuneSpec:
         if not self.scenarios:
             raise ValueError("scenarios: name at least one")
         for s in self.scenarios:
-            if s not in BUILTIN and not s.lower().endswith(".csv"):
+            if s not in BUILTIN and not s.lower().endswith((".csv", ".mcap")):
                 raise ValueError(
-                    f"scenarios: unknown scenario {s!r}: use {', '.join(BUILTIN)} or a CSV file"
+                    f"scenarios: unknown scenario {s!r}: use {', '.join(BUILTIN)}, a CSV file "
+                    "or a ROS 2 bag (.mcap)"
                 )
         if len(set(self.scenarios)) != len(self.scenarios):
             raise ValueError("scenarios: each scenario once")
@@ -127,7 +129,7 @@ def search_cases(
         for s in _seeds_of(name, seed_list, spec.base):
             run = replace(spec.base, scenario=name, controller=controller, seed=s,
                           pid_gains=gains)  # fmt: skip
-            cases.append(build_case(run, table, resolve(name, s)))
+            cases.append(build_case(run, table, resolve_scenario(name, s)))
             labels.append((name, s))
     return cases, labels
 
