@@ -1,12 +1,14 @@
 # The two commands of README.md: `make run` and `make test`. Both install into .venv first.
 VENV ?= .venv
 PY := $(VENV)/bin/python
+# The ROS 2 extra is installed too: its tests (real rclpy over Fast DDS) are in the suite.
+EXTRAS ?= dev,ros
 
 .PHONY: run test lint bench
 $(VENV)/.installed: pyproject.toml
 	python3 -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[dev]'
+	$(PY) -m pip install -q -e '.[$(EXTRAS)]'
 	touch $@
 
 run: $(VENV)/.installed

@@ -10,7 +10,6 @@ import argparse
 import csv
 import json
 import math
-import os
 import sys
 from collections.abc import Sequence
 from typing import Any
@@ -18,6 +17,7 @@ from typing import Any
 from pydantic import ValidationError
 from pydantic.fields import FieldInfo
 
+from app.flights import MAX_FLIGHT_FILE_BYTES
 from app.labels import METRIC_ROWS
 from app.options import MAX_PERIODS, RunOptions, check_periods
 from sim.controllers import CONTROLLER_NAMES
@@ -46,8 +46,8 @@ def _whole(low: int, high: int | None = None) -> Any:
 
 MAX_BENCH_SCENARIOS = 100_000
 MAX_SWEEP_VALUES = 20
-MAX_CSV_FILE_BYTES = 128 << 20
-"""A recorded trajectory larger than this is refused unread (2,000,000 rows of 64 bytes)."""
+MAX_CSV_FILE_BYTES = MAX_FLIGHT_FILE_BYTES
+"""A recorded trajectory (CSV or ROS 2 bag) larger than this is refused unread."""
 
 # -- the run's options, derived from app.options.RunOptions ---------------------------------
 
@@ -97,6 +97,12 @@ def _add_run_options(p: argparse.ArgumentParser, exclude: tuple[str, ...] = ()) 
                 groups[group_name].add_argument(
                     "--kb", metavar="FILE.json", help="knowledge base (default: Table 1)"
                 )
+                if "scenario" not in exclude:
+                    groups[group_name].add_argument(
+                        "--topic", metavar="TOPIC", help="with --scenario FILE.mcap (a ROS 2 "
+                        "bag): the flight's topic, PoseStamped or Odometry (default /uav/pose, "
+                        "or the bag's only pose topic)",
+                    )  # fmt: skip
         help_text = info.description or ""
         if info.default is not None and "default" not in help_text:
             help_text += f" (default {_default_text(info.default, str(extra.get('unit', '')))})"
@@ -254,6 +260,9 @@ def build_parser() -> argparse.ArgumentParser:
     from app.tune.command import add_parser as add_tune_parser
 
     add_tune_parser(sub, _add_run_options, _whole)
+    from app.ros2.cli import add_parsers as add_ros2_parsers
+
+    add_ros2_parsers(sub, _whole)
     return parser
 
 
@@ -275,17 +284,20 @@ def _read_file(path: str, max_bytes: int) -> bytes:
         raise CliError(f"{path}: {exc}") from None
 
 
-def _load_target(scenario: str, seed: int) -> Any:
+def _load_target(scenario: str, seed: int, topic: str | None = None) -> Any:
     """A built-in scenario, or a recorded trajectory read here (a regular file within the
-    size limit) and parsed by sim.target."""
-    from sim.target import BUILTIN, ScenarioError, parse_trajectory_csv, resolve
+    size limit) and parsed by sim.target (a CSV) or app.flights (a ROS 2 bag's topic)."""
+    from app.flights import is_bag, names_a_file, parse_flight
+    from sim.target import ScenarioError, parse_trajectory_csv, resolve
 
     try:
-        if scenario in BUILTIN or not (
-            scenario.lower().endswith(".csv") or os.path.lexists(scenario)
-        ):
+        if not names_a_file(scenario):
+            if topic is not None:
+                raise CliError("--topic: a topic is read from a ROS 2 bag (--scenario FILE.mcap)")
             return resolve(scenario, seed)
         raw = _read_file(scenario, MAX_CSV_FILE_BYTES)
+        if is_bag(scenario, raw) or topic is not None:
+            return parse_flight(raw, scenario, topic)
         try:
             text = raw.decode("utf-8-sig")
         except UnicodeDecodeError:
@@ -303,7 +315,9 @@ def _load_inputs(args: argparse.Namespace, options: RunOptions) -> tuple[Any, An
         doc = kb.load_document(args.kb) if args.kb else kb.default_document()
     except kb.KnowledgeBaseError as exc:
         raise CliError(str(exc)) from None
-    return doc.to_table(), _load_target(options.scenario, options.seed)
+    return doc.to_table(), _load_target(
+        options.scenario, options.seed, getattr(args, "topic", None)
+    )
 
 
 def _case(spec: Any, table: Any, target: Any) -> Any:
@@ -538,9 +552,15 @@ def _join_negative_lists(argv: Sequence[str]) -> list[str]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from app.ros2.cli import split_ros_args
+
     parser = build_parser()
-    args = parser.parse_args(_join_negative_lists(sys.argv[1:] if argv is None else argv))
+    argv, ros_args = split_ros_args(sys.argv[1:] if argv is None else argv)
+    args = parser.parse_args(_join_negative_lists(argv))
+    args.ros_args = ros_args
     try:
+        if ros_args and args.command != "ros2":
+            raise CliError("--ros-args: only `expertpid ros2` takes ROS arguments")
         return int(args.handler(args))
     except CliError as exc:
         print(f"expertpid: error: {exc}", file=sys.stderr)
