@@ -92,6 +92,7 @@ class TrackerNode:
         self.last_step_wall = time.monotonic()
         self.zero_sent = False
         self._fault_text = ""
+        self._state_due = False  # a state at the next period (the first of a new version)
         self._make_topics()
         if s.uav:
             self.mav = MavlinkUav(s.uav, s.mavlink_timeout_s)
@@ -233,7 +234,7 @@ class TrackerNode:
             return
         self.knowledge = k
         self.log.info(f"{k.label} in force from the next control period")
-        self._publish_state()
+        self._state_due = True
 
     # --- the control period -----------------------------------------------------------------
 
@@ -275,6 +276,9 @@ class TrackerNode:
             if not fault_text:
                 self.log.info("poses in hand again: tracking")
             self._fault_text = fault_text
+            self._state_due = True
+        if self._state_due:
+            self._state_due = False
             self._publish_state()
 
     def _state(self, step: Step | None) -> tuple[int, str, list[tuple[str, str]]]:
