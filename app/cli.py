@@ -571,4 +571,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # `python -m app.cli`: run the module `app.cli` itself (not this copy, `__main__`), so that
+    # the CliError the subcommands import from app.cli is the one main catches.
+    from app.cli import main as _main
+
+    sys.exit(_main())
