@@ -25,7 +25,10 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 NODE_START_TIMEOUT_S = 60.0
 
-rclpy = pytest.importorskip("rclpy", reason="the ROS 2 extra (pip install -e '.[dev,ros]')")
+if os.environ.get("EXPERTPID_REQUIRE_ROS"):  # CI: a missing extra fails, never skips
+    import rclpy
+else:
+    rclpy = pytest.importorskip("rclpy", reason="the ROS 2 extra (pip install -e '.[dev,ros]')")
 
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from geometry_msgs.msg import PoseStamped, Twist  # noqa: E402

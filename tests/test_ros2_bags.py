@@ -6,15 +6,13 @@ or 422); a live session's run log as a ROS 2 bag opens in the mcap ROS 2 reader.
 from __future__ import annotations
 
 import io
-import subprocess
-import sys
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
-from bag_support import read_bag
+from bag_support import read_bag, run_cli
 from mcap_ros2.writer import Writer
 
 from app.ros2 import msgdefs
@@ -24,11 +22,6 @@ from sim.target import parse_trajectory_csv
 ROOT = Path(__file__).resolve().parent.parent
 SAMPLES = [(0.0, 1.0, 0.0, 2.0), (0.5, 1.5, 0.25, 2.0), (1.25, 2.0, 1.0, 2.5), (3.0, 0.5, 2.0, 3.0)]
 T0_NS = 1_700_000_000_123_456_789
-
-
-def _cli(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "app.cli", *args], cwd=cwd,
-                          capture_output=True, text=True, timeout=300)  # fmt: skip
 
 
 def _pose_bag(topic: str = "/uav/pose") -> bytes:
@@ -65,7 +58,7 @@ def _odometry_bag(topic: str) -> bytes:
 
 
 def _csv_trace(tmp: Path, scenario: str, *extra: str) -> str:
-    out = _cli("run", "--scenario", scenario, *extra, "--trace", str(tmp / "t.csv"), cwd=tmp)
+    out = run_cli("run", "--scenario", scenario, *extra, "--trace", str(tmp / "t.csv"), cwd=tmp)
     assert out.returncode == 0, out.stderr
     return (tmp / "t.csv").read_text()
 
@@ -93,22 +86,22 @@ def test_a_bags_flight_runs_as_the_csv_of_its_samples(tmp_path, kind):
 
 def test_a_bag_without_the_topic_is_one_message(tmp_path):
     (tmp_path / "b.mcap").write_bytes(_pose_bag("/drone/pose"))
-    out = _cli("run", "--scenario", "b.mcap", "--topic", "/uav/pose", cwd=tmp_path)
+    out = run_cli("run", "--scenario", "b.mcap", "--topic", "/uav/pose", cwd=tmp_path)
     assert out.returncode == 2 and out.stdout == ""
     assert out.stderr == (
         "expertpid: error: b.mcap: no topic '/uav/pose' in the bag; its topics: /cmd_vel "
         "(geometry_msgs/msg/Twist), /drone/pose (geometry_msgs/msg/PoseStamped)\n"
     )
-    out = _cli("run", "--scenario", "b.mcap", "--topic", "/cmd_vel", cwd=tmp_path)
+    out = run_cli("run", "--scenario", "b.mcap", "--topic", "/cmd_vel", cwd=tmp_path)
     assert out.returncode == 2
     assert out.stderr == (
         "expertpid: error: b.mcap: topic /cmd_vel is geometry_msgs/msg/Twist; a flight is read "
         "from geometry_msgs/msg/PoseStamped or nav_msgs/msg/Odometry\n"
     )
     (tmp_path / "cut.mcap").write_bytes(_pose_bag()[:-200][:60])
-    out = _cli("run", "--scenario", "cut.mcap", cwd=tmp_path)
+    out = run_cli("run", "--scenario", "cut.mcap", cwd=tmp_path)
     assert out.returncode == 2 and out.stderr.count("\n") == 1 and "cut.mcap" in out.stderr
-    out = _cli("run", "--scenario", "rear", "--topic", "/uav/pose", cwd=tmp_path)
+    out = run_cli("run", "--scenario", "rear", "--topic", "/uav/pose", cwd=tmp_path)
     assert out.returncode == 2 and "--topic" in out.stderr and "Traceback" not in out.stderr
 
 

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from bag_support import run_cli
 from ros_support import (  # noqa: F401  (fixtures)
     ROOT,
     NodeProcess,
@@ -42,12 +43,6 @@ WITHOUT_ROS = (
 )
 
 
-def _cli(*args: str, cwd: Path, env: dict[str, str] | None = None,
-         timeout: float = 120) -> subprocess.CompletedProcess[str]:  # fmt: skip
-    return subprocess.run([sys.executable, "-m", "app.cli", *args], cwd=cwd, env=env,
-                          capture_output=True, text=True, timeout=timeout)  # fmt: skip
-
-
 def _without_ros(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
     return subprocess.run([sys.executable, "-c", WITHOUT_ROS, *args], cwd=cwd,
                           capture_output=True, text=True, timeout=120)  # fmt: skip
@@ -66,15 +61,17 @@ def test_without_the_extra_ros2_says_in_one_line_which_extra_to_install(tmp_path
 
 def test_an_unreachable_server_is_one_message(tmp_path):
     port = free_tcp_port()
-    out = _cli("ros2", "--server", f"http://127.0.0.1:{port}", "--kb-id", "default", cwd=tmp_path)
+    out = run_cli(
+        "ros2", "--server", f"http://127.0.0.1:{port}", "--kb-id", "default", cwd=tmp_path
+    )
     assert out.returncode == 2
     assert out.stderr.startswith(
         f"expertpid: error: cannot reach the server http://127.0.0.1:{port}"
     )
     assert out.stderr.count("\n") == 1
-    out = _cli("export", "--kb", "default", "--server", f"http://127.0.0.1:{port}", cwd=tmp_path)
+    out = run_cli("export", "--kb", "default", "--server", f"http://127.0.0.1:{port}", cwd=tmp_path)
     assert out.returncode == 2 and "cannot reach the server" in out.stderr
-    out = _cli("ros2", "--kb-id", "default", cwd=tmp_path)
+    out = run_cli("ros2", "--kb-id", "default", cwd=tmp_path)
     assert out.returncode == 2 and "--server URL" in out.stderr
 
 
@@ -151,13 +148,13 @@ def test_an_exported_parameter_file_runs_the_exported_knowledge_base(
     peers,  # noqa: F811
 ):
     url, kb_id, doc = _stored_kb(tmp_path)
-    out = _cli("export", "--kb", kb_id, "--db", url, "--format", "ros2-params", "-o", "p.yaml",
+    out = run_cli("export", "--kb", kb_id, "--db", url, "--format", "ros2-params", "-o", "p.yaml",
                cwd=tmp_path)  # fmt: skip
     assert out.returncode == 0, out.stderr
     params = yaml.safe_load((tmp_path / "p.yaml").read_text())["expertpid_tracker"]
     kb_json = params["ros__parameters"]["kb_json"]
     assert kb_json == dump_document(doc) and params["ros__parameters"]["control_rate_hz"] == 50.0
-    missing = _cli("export", "--kb", "nope", "--db", url, cwd=tmp_path)
+    missing = run_cli("export", "--kb", "nope", "--db", url, cwd=tmp_path)
     assert missing.returncode == 2 and missing.stderr.startswith("expertpid: error: --kb: ")
     nodes.append(node := NodeProcess(["--ros-args", "--params-file", "p.yaml", "-p",
                                       "deterministic:=true"], domain, tmp_path))  # fmt: skip

@@ -11,6 +11,7 @@ import json
 import math
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -127,47 +128,64 @@ def test_the_node_closes_the_loop_on_the_rear_scenario(tmp_path, domain, nodes, 
     assert abs(got["steady_state_deviation_m"] - want["steady_state_deviation_m"]) <= 0.02
 
 
-def _mavlink_sender(port: int):
-    from pymavlink import mavutil
+class Autopilot:
+    """A UAV's autopilot in a thread: its position streamed over MAVLink (pymavlink) at 50 Hz
+    as LOCAL_POSITION_NED, or ATT_POS_MOCAP, from before the node listens until closed."""
 
-    return mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=1)
+    def __init__(self, port: int) -> None:
+        from pymavlink import mavutil
+
+        self.conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=1)
+        self.ned = (1.0, 3.0, -1.5)
+        self.message = "LOCAL_POSITION_NED"
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        t0 = time.monotonic()
+        while not self._stop.wait(PERIOD_S):
+            north, east, down = self.ned
+            ms = int((time.monotonic() - t0) * 1000)
+            if self.message == "LOCAL_POSITION_NED":
+                self.conn.mav.local_position_ned_send(ms, north, east, down, 0.0, 0.0, 0.0)
+            else:
+                self.conn.mav.att_pos_mocap_send(ms * 1000, [1.0, 0.0, 0.0, 0.0], north, east,
+                                                 down)  # fmt: skip
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+        self.conn.close()
 
 
-def _send_ned(conn, north: float, east: float, down: float, seconds: float, peer: Peer) -> None:
-    """LOCAL_POSITION_NED at 50 Hz, and the UGV at the origin facing +x, for `seconds`."""
+def _ugv_at_origin(peer: Peer, seconds: float) -> None:
     end = time.monotonic() + seconds
-    boot = int(time.monotonic() * 1000) & 0xFFFFFFFF
     while time.monotonic() < end:
-        conn.mav.local_position_ned_send(boot, north, east, down, 0.0, 0.0, 0.0)
         peer.ugv.publish(pose_msg(time.time(), 0.0, 0.0, 0.0))
         time.sleep(PERIOD_S)
 
 
 def test_a_mavlink_stream_drives_the_uav_position(tmp_path, domain, nodes, peers):  # noqa: F811
     port = free_udp_port()
-    nodes.append(node := NodeProcess(["--uav", f"mavlink:udpin:127.0.0.1:{port}"], domain,
-                                     tmp_path))  # fmt: skip
-    peers.append(peer := Peer(domain))
-    conn = _mavlink_sender(port)
+    autopilot = Autopilot(port)
     try:
-        # the node waits for the first MAVLink message before it starts its timer
-        deadline = time.monotonic() + 60.0
-        while peer.node.count_publishers("/cmd_vel") == 0:
-            assert time.monotonic() < deadline, "".join(node.log)
-            conn.mav.local_position_ned_send(0, 1.0, 3.0, -1.5, 0.0, 0.0, 0.0)
-            time.sleep(0.05)
-        node.wait_for("50 Hz")
+        nodes.append(node := NodeProcess(["--uav", f"mavlink:udpin:127.0.0.1:{port}"], domain,
+                                         tmp_path))  # fmt: skip
+        peers.append(peer := Peer(domain))
+        node.wait_for("50 Hz")  # (after the first MAVLink message)
         peer.until(lambda: peer.ugv.get_subscription_count() > 0, 30.0, "the node's UGV topic")
         # north 1, east 3: in the lab's frame (x east, y north) the UAV is at (3, 1), left
-        _send_ned(conn, 1.0, 3.0, -1.5, 1.5, peer)
+        _ugv_at_origin(peer, 1.5)
         left = peer.last_state()
+        autopilot.ned, autopilot.message = (-1.0, 3.0, -1.5), "ATT_POS_MOCAP"
         n_before = peer.n_twists()
-        _send_ned(conn, -1.0, 3.0, -1.5, 1.5, peer)
+        _ugv_at_origin(peer, 1.5)
         right = peer.last_state()
         with peer._lock:
             late_twists = [w for _, _, w in peer.twists[n_before:]][-10:]
     finally:
-        conn.close()
+        autopilot.close()
     assert node.interrupt() == 0
     assert (float(left["uav_x"]), float(left["uav_y"])) == (3.0, 1.0)
     assert (float(right["uav_x"]), float(right["uav_y"])) == (3.0, -1.0)
