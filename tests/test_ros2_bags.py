@@ -15,6 +15,7 @@ import pytest
 from bag_support import read_bag, run_cli
 from mcap_ros2.writer import Writer
 
+import kb
 from app.ros2 import msgdefs
 from app.ros2.bags import BagWriter
 from sim.target import parse_trajectory_csv
@@ -148,3 +149,19 @@ def test_a_session_takes_a_bag_upload_and_gives_its_run_log_as_a_ros2_bag(server
     last = dict(zip(header, rows[len(ugv)].split(","), strict=False))
     assert len(ugv) == len(rows) - 1
     assert ugv[-1].pose.position.x == pytest.approx(float(last["x"]), rel=1e-9)
+
+
+def test_tuning_reads_a_bags_flight_as_the_csv_of_its_samples(tmp_path, monkeypatch):
+    from app.tune.search import TuneSpec, search_cases
+
+    (tmp_path / "flight.mcap").write_bytes(_pose_bag())
+    (tmp_path / "flight.csv").write_text(CSV)
+    monkeypatch.chdir(tmp_path)
+    table = kb.default_document().to_table()
+    spec = TuneSpec(scenarios=("flight.mcap", "flight.csv"), seeds=1, budget=2)
+    spec.validate()
+    (bag_case, csv_case), labels = search_cases(spec, table, "expert-smooth")
+    assert labels == [("flight.mcap", 0), ("flight.csv", 0)]
+    assert bag_case.target.table is not None and csv_case.target.table is not None
+    np.testing.assert_array_equal(bag_case.target.table, csv_case.target.table)
+    assert bag_case.duration_s == csv_case.duration_s == SAMPLES[-1][0]

@@ -10,11 +10,13 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import pytest
 import yaml
 from bag_support import run_cli
 from ros_support import (  # noqa: F401  (fixtures)
+    RELIABLE,
     ROOT,
     NodeProcess,
     Peer,
@@ -141,6 +143,15 @@ def _stored_kb(tmp_path: Path) -> tuple[str, str, kb.KnowledgeBaseDocument]:
     return url, kb_id, doc
 
 
+def _odometry(t_s: float, x: float, y: float, yaw: float) -> Any:
+    from nav_msgs.msg import Odometry
+
+    m = Odometry()
+    p = pose_msg(t_s, x, y, yaw)
+    m.header, m.child_frame_id, m.pose.pose = p.header, "base_link", p.pose
+    return m
+
+
 def test_an_exported_parameter_file_runs_the_exported_knowledge_base(
     tmp_path,
     domain,  # noqa: F811
@@ -156,17 +167,23 @@ def test_an_exported_parameter_file_runs_the_exported_knowledge_base(
     assert kb_json == dump_document(doc) and params["ros__parameters"]["control_rate_hz"] == 50.0
     missing = run_cli("export", "--kb", "nope", "--db", url, cwd=tmp_path)
     assert missing.returncode == 2 and missing.stderr.startswith("expertpid: error: --kb: ")
-    nodes.append(node := NodeProcess(["--ros-args", "--params-file", "p.yaml", "-p",
-                                      "deterministic:=true"], domain, tmp_path))  # fmt: skip
+    # (and the UGV's pose from nav_msgs/Odometry, as a wheel-odometry or mocap driver gives it)
+    args = ["--ros-args", "--params-file", "p.yaml", "-p", "deterministic:=true",
+            "-p", "ugv_odom_topic:=/ugv/odom"]  # fmt: skip
+    nodes.append(node := NodeProcess(args, domain, tmp_path))
     peers.append(peer := Peer(domain))
+    from nav_msgs.msg import Odometry
+
+    odom = peer.node.create_publisher(Odometry, "/ugv/odom", RELIABLE)
     node.wait_for("deterministic")
-    peer.wait_matched()
+    peer.until(lambda: odom.get_subscription_count() > 0 and peer.uav.get_subscription_count() > 0
+               and peer.node.count_publishers("/cmd_vel") > 0, 30.0, "the node")  # fmt: skip
     ugv, uav = (0.2, -0.1, 0.3), (3.0, 1.0)
     n = 5
     for k in range(n):
         t = 100.0 + 0.02 * k
         peer.uav.publish(pose_msg(t, *uav))
-        peer.ugv.publish(pose_msg(t, *ugv))
+        odom.publish(_odometry(t, *ugv))
         time.sleep(0.05)
     peer.until(lambda: sum(1 for _, v, _w in peer.twists if v != 0.0) >= n, 30.0, "the Twists")
     assert node.interrupt() == 0
