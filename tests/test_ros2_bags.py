@@ -114,6 +114,7 @@ def server(tmp_path_factory: pytest.TempPathFactory):
         yield srv
 
 
+@pytest.mark.slow
 def test_a_session_takes_a_bag_upload_and_gives_its_run_log_as_a_ros2_bag(server):
     with server.client() as http:
         sid = http.post("/api/sessions", json={}).json()["id"]

@@ -36,6 +36,8 @@ from kb.document import dump_document
 from kb.store import KnowledgeBaseStore
 from sim.scenarios import RunSpec
 
+pytestmark = pytest.mark.slow  # (nodes started in child processes)
+
 WITHOUT_ROS = (
     "import sys\n"
     "for name in ('rclpy', 'geometry_msgs', 'nav_msgs', 'diagnostic_msgs', 'pymavlink'):\n"

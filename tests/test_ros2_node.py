@@ -32,6 +32,8 @@ from app.ros2.frames import twist_of_command
 from sim.engine import simulate
 from sim.scenarios import RunSpec, build_case
 
+pytestmark = pytest.mark.slow  # (nodes started in child processes)
+
 T0_S = 1000.0  # the stamps of the poses sent: T0_S + the trace's t
 WINDOW = 4  # poses sent ahead of the Twists received
 
