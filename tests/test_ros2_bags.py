@@ -6,6 +6,7 @@ or 422); a live session's run log as a ROS 2 bag opens in the mcap ROS 2 reader.
 from __future__ import annotations
 
 import io
+import json
 import time
 from pathlib import Path
 from typing import Any
@@ -166,3 +167,15 @@ def test_tuning_reads_a_bags_flight_as_the_csv_of_its_samples(tmp_path, monkeypa
     assert bag_case.target.table is not None and csv_case.target.table is not None
     np.testing.assert_array_equal(bag_case.target.table, csv_case.target.table)
     assert bag_case.duration_s == csv_case.duration_s == SAMPLES[-1][0]
+
+
+def test_bench_ros2_prints_its_figures_against_their_references(capsys):
+    from app.ros2.bench import main as bench
+
+    assert bench(["--periods", "20", "--messages", "200", "--repeat", "1", "--json"]) == 0
+    figures = json.loads(capsys.readouterr().out)
+    c, b = figures["control_step"], figures["bag_reading"]
+    assert c["periods"] == 20 and b["messages"] == 200
+    assert c["ratio"] == pytest.approx(c["node_step_us"] / c["engine_period_us"])
+    assert c["share_of_period"] == pytest.approx(c["node_step_us"] * 1e-6 / 0.02)
+    assert b["vs_decoder"] == pytest.approx(b["read_flight_msg_per_s"] / b["decoder_msg_per_s"])
