@@ -67,5 +67,6 @@ def resolve_scenario(name: str, seed: int = 0, topic: str | None = None) -> Targ
     if names_a_file(name):
         return load_flight(name, topic)
     if topic is not None:
-        raise ScenarioError(f"{name}: a topic is read from a ROS 2 bag (.mcap)")
+        raise ScenarioError(f"--topic {topic}: a topic is read from a ROS 2 bag (.mcap), not "
+                            f"from the scenario {name}")  # fmt: skip
     return resolve(name, seed)

@@ -101,7 +101,7 @@ def add_parsers(sub: Any, whole: Any) -> None:
 
 
 def _error(message: str) -> Exception:
-    from app.cli import CliError
+    from app.flags import CliError
 
     return CliError(message)
 
