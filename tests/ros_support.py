@@ -23,7 +23,7 @@ from typing import Any
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-NODE_START_TIMEOUT_S = 60.0
+NODE_START_TIMEOUT_S = 300.0  # (a cold numba cache compiles the step first)
 
 if os.environ.get("EXPERTPID_REQUIRE_ROS"):  # CI: a missing extra fails, never skips
     import rclpy

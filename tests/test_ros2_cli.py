@@ -49,7 +49,7 @@ WITHOUT_ROS = (
 
 def _without_ros(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
     return subprocess.run([sys.executable, "-c", WITHOUT_ROS, *args], cwd=cwd,
-                          capture_output=True, text=True, timeout=120)  # fmt: skip
+                          capture_output=True, text=True, timeout=600)  # fmt: skip
 
 
 def test_without_the_extra_ros2_says_in_one_line_which_extra_to_install(tmp_path):
