@@ -41,7 +41,13 @@ __all__ = [
 MAX_BENCH_SCENARIOS = 100_000
 
 
+def _csv(values: tuple[float, ...]) -> str:
+    return ",".join(f"{v:g}" for v in values)
+
+
 def build_parser() -> argparse.ArgumentParser:
+    from app.sweep import DEFAULT_SCALES, DEFAULT_SPEEDS
+
     parser = argparse.ArgumentParser(
         prog="expertpid",
         description="UGV tracking a UAV with an expert PID whose gains come from a knowledge base.",
@@ -79,15 +85,15 @@ def build_parser() -> argparse.ArgumentParser:
     add_run_options(sweep, exclude=("controller",))
     sweep.add_argument(
         "--scales",
-        default="1,2,3,4,5,6,8",
+        default=_csv(DEFAULT_SCALES),
         metavar="K,K,..",
-        help="command scales (default 1,2,3,4,5,6,8)",
+        help=f"command scales (default {_csv(DEFAULT_SCALES)})",
     )
     sweep.add_argument(
         "--speeds",
-        default="0.4,0.6,0.8,1.0",
+        default=_csv(DEFAULT_SPEEDS),
         metavar="V,V,..",
-        help="speed limits in m/s (default 0.4,0.6,0.8,1.0)",
+        help=f"speed limits in m/s (default {_csv(DEFAULT_SPEEDS)})",
     )
     sweep.add_argument("--json", action="store_true")
     sweep.set_defaults(handler=_sweep)
@@ -121,7 +127,20 @@ def build_parser() -> argparse.ArgumentParser:
     from app.ros2.cli import add_parsers as add_ros2_parsers
 
     add_ros2_parsers(sub, whole)
+    # `--scenari rear` is an unknown flag, not `--scenario` (argparse's abbreviations, off).
+    for each in _parsers(parser):
+        each.allow_abbrev = False
     return parser
+
+
+def _parsers(parser: argparse.ArgumentParser) -> list[argparse.ArgumentParser]:
+    """The parser and every subcommand's parser under it."""
+    out = [parser]
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for child in dict.fromkeys(action.choices.values()):
+                out += _parsers(child)
+    return out
 
 
 def _inputs(args: argparse.Namespace, options: RunOptions) -> tuple[Any, Any]:
@@ -285,7 +304,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     parser = build_parser()
     argv, ros_args = split_ros_args(sys.argv[1:] if argv is None else argv)
-    args = parser.parse_args(join_negative_lists(argv))
+    args, unknown = parser.parse_known_args(join_negative_lists(argv))
+    if unknown:  # told with the subcommand's usage, not the top level's
+        sub = next(p for p in _parsers(parser) if p.prog == f"{parser.prog} {args.command}")
+        sub.error(f"unrecognized arguments: {' '.join(unknown)}")
     args.ros_args = ros_args
     try:
         if ros_args and args.command != "ros2":
