@@ -16,6 +16,7 @@ import pytest
 import yaml
 from bag_support import run_cli
 from ros_support import (  # noqa: F401  (fixtures)
+    NODE_START_TIMEOUT_S,
     RELIABLE,
     ROOT,
     NodeProcess,
@@ -80,7 +81,7 @@ def test_an_unreachable_server_is_one_message(tmp_path):
 
 
 def _one_error(node: NodeProcess) -> str:
-    status = node.proc.wait(timeout=120)
+    status = node.proc.wait(timeout=NODE_START_TIMEOUT_S)
     errors = [line for line in node.stderr().splitlines() if line.startswith("expertpid: error:")]
     assert status == 2 and len(errors) == 1, node.stderr()
     assert "Traceback" not in node.stderr()
