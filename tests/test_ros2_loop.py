@@ -116,9 +116,10 @@ def test_the_node_closes_the_loop_on_the_rear_scenario(tmp_path, domain, nodes, 
     print(f"{len(a)} periods; {len(late)} late by more than two periods")
     scale = VehicleParams().command_scale
     nominal = np.arange(len(a)) * PERIOD_S  # (each row within a few ms of it)
-    got = evaluate_trace(nominal, a[:, 1], a[:, 2], a[:, 3], a[:, 4], a[:, 5] / scale,
-                         a[:, 6] / scale, np.zeros(len(a), dtype=np.int64),
-                         params=MetricParams()).to_dict()  # fmt: skip
+    columns = {"t": nominal, "x": a[:, 1], "y": a[:, 2], "target_x": a[:, 3],
+               "target_y": a[:, 4], "u_linear": a[:, 5] / scale, "u_angular": a[:, 6] / scale,
+               "rule": np.zeros(len(a), dtype=np.int64)}  # fmt: skip
+    got = evaluate_trace(columns, params=MetricParams()).to_dict()
     print({k: (got[k], want[k]) for k in (*CLOSE_METRICS, "overshoot_m", "final_distance_m")})
     final = math.hypot(a[-1, 1] - a[-1, 3], a[-1, 2] - a[-1, 4])
     assert final <= MetricParams().tolerance_m, f"the UGV ends {final:.3f} m from the UAV"
