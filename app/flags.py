@@ -131,6 +131,12 @@ def add_run_options(p: argparse.ArgumentParser, exclude: tuple[str, ...] = ()) -
                 groups[group_name].add_argument(
                     "--kb", metavar="FILE.json", help="knowledge base (default: Table 1)"
                 )
+                if "scenario" not in exclude:
+                    groups[group_name].add_argument(
+                        "--topic", metavar="TOPIC", help="with --scenario FILE.mcap (a ROS 2 "
+                        "bag): the flight's topic, PoseStamped or Odometry (default /uav/pose, "
+                        "or the bag's only pose topic)",
+                    )  # fmt: skip
         kw: dict[str, Any] = {"dest": name, "default": None, "help": help_text(name)}
         if "choices" in extra:
             kw["choices"] = extra["choices"]

@@ -11,7 +11,6 @@ Memory does not grow with a run's duration: metrics are kept online, records are
 from __future__ import annotations
 
 import math
-import os
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Any
@@ -19,9 +18,9 @@ from typing import Any
 import numpy as np
 from pydantic import ValidationError
 
+from app.flights import MAX_FLIGHT_FILE_BYTES, resolve_scenario
 from app.options import RunOptions, check_periods
 from app.sweep import direction
-from kb.document import FileRefused, read_regular_file
 from kb.problems import problems
 from sim import layout as L
 from sim.controllers import CONTROLLER_NAMES
@@ -29,7 +28,7 @@ from sim.engine import Batch, Case
 from sim.expert import RuleTable
 from sim.params import ParameterError
 from sim.scenarios import build_case
-from sim.target import BUILTIN, ScenarioError, TargetSpec, parse_trajectory_csv, resolve
+from sim.target import BUILTIN, TargetSpec, parse_trajectory_csv, resolve
 
 __all__ = [
     "MAX_CSV_FILE_BYTES",
@@ -48,8 +47,8 @@ __all__ = [
     "trajectories",
 ]
 
-MAX_CSV_FILE_BYTES = 128 << 20
-"""A recorded trajectory file larger than this is refused unread (2,000,000 rows of 64 bytes)."""
+MAX_CSV_FILE_BYTES = MAX_FLIGHT_FILE_BYTES
+"""A recorded trajectory file (CSV or ROS 2 bag) larger than this is refused unread."""
 MAX_SWEEP_VALUES = 20
 """Values of one axis of a sweep's grid."""
 TRACE_CHUNK = 2000
@@ -59,20 +58,11 @@ TRACE_CHUNK = 2000
 # --- scenarios ------------------------------------------------------------------------------
 
 
-def file_target(scenario: str, seed: int) -> TargetSpec:
-    """A built-in scenario, or a recorded trajectory read from a file (a regular file within
-    MAX_CSV_FILE_BYTES, UTF-8) and parsed by sim.target; ScenarioError naming the file."""
-    if scenario in BUILTIN or not (scenario.lower().endswith(".csv") or os.path.lexists(scenario)):
-        return resolve(scenario, seed)
-    try:
-        raw = read_regular_file(scenario, MAX_CSV_FILE_BYTES)
-    except FileRefused as exc:
-        raise ScenarioError(f"{scenario}: {exc}") from None
-    try:
-        text = raw.decode("utf-8-sig")
-    except UnicodeDecodeError:
-        raise ScenarioError(f"{scenario}: not a CSV file (not UTF-8 text)") from None
-    return parse_trajectory_csv(text, scenario)  # (CR, LF or CRLF line endings)
+def file_target(scenario: str, seed: int, topic: str | None = None) -> TargetSpec:
+    """A built-in scenario, or a recorded flight read from a file (a regular file within
+    MAX_CSV_FILE_BYTES): a UTF-8 CSV parsed by sim.target, or a ROS 2 bag's `topic` read by
+    app.flights; ScenarioError naming the file."""
+    return resolve_scenario(scenario, seed, topic)
 
 
 def text_target(options: RunOptions, csv_text: str | None) -> TargetSpec:

@@ -32,6 +32,7 @@ from app.api.deps import (
     validated,
 )
 from app.errors import BODY_RESPONSES, COMMON_RESPONSES, ApiError, Problem, problem_response
+from app.flights import MAX_UPLOAD_INFLATED_BYTES, parse_flight
 from app.live.cases import LiveSettings
 from app.live.downloads import Busy, Downloads
 from app.live.sessions import (
@@ -51,7 +52,7 @@ from app.ratelimit import SESSION_RATE
 from app.version import PROJECT_VERSION
 from kb.compiled import KnowledgeBase
 from sim.params import MAX_COORD_M
-from sim.target import ScenarioError, parse_trajectory_csv
+from sim.target import ScenarioError
 
 APPLY_TIMEOUT_S = 10.0
 """How long a request waits for the live loop to apply its change (503 beyond)."""
@@ -471,12 +472,15 @@ async def put_session_kb(session_id: str, m: Manager, request: Request) -> Sessi
 
 @router.put(
     "/{session_id}/scenario",
-    summary="Upload a recorded UAV trajectory (CSV) as the scenario",
+    summary="Upload a recorded UAV trajectory (CSV, or a ROS 2 bag in MCAP) as the scenario",
     responses={**NOT_FOUND, **BODY_RESPONSES},
     openapi_extra={
         "requestBody": {
             "required": True,
-            "content": {"text/csv": {"schema": {"type": "string"}, "example": "t,x,y\n0,1,0\n"}},
+            "content": {
+                "text/csv": {"schema": {"type": "string"}, "example": "t,x,y\n0,1,0\n"},
+                "application/octet-stream": {"schema": {"type": "string", "format": "binary"}},
+            },
         }
     },
 )
@@ -485,21 +489,24 @@ async def put_session_scenario(
     m: Manager,
     request: Request,
     name: Annotated[
-        str, Query(pattern=r"^[A-Za-z0-9_.-]{1,64}\.csv$", description="the file's name")
+        str,
+        Query(pattern=r"^[A-Za-z0-9_.-]{1,64}\.(csv|mcap)$", description="the file's name"),
     ] = "upload.csv",
+    topic: Annotated[
+        str | None,
+        Query(pattern=r"^/?[A-Za-z0-9_/~]{1,256}$", description="a bag's flight topic"),
+    ] = None,
 ) -> SessionRead:
-    """The body is the CSV as `expertpid run --scenario FILE.csv` reads it (t,x,y[,z]); it
-    is capped by EXPERTPID_MAX_BODY_BYTES, like one through the 3D view."""
+    """The body is the CSV as `expertpid run --scenario FILE.csv` reads it (t,x,y[,z]), or a
+    ROS 2 bag (name ending .mcap) whose `topic` (default /uav/pose, or its only pose topic:
+    PoseStamped or Odometry) is the flight, as `--scenario FILE.mcap --topic T` reads it.
+    Capped by EXPERTPID_MAX_BODY_BYTES, parsed in a worker thread."""
     _info(m, session_id)
     raw = await request.body()
 
     def work() -> Future[Any]:
         try:
-            text = raw.decode("utf-8-sig")
-        except UnicodeDecodeError:
-            raise ApiError(422, [f"{name}: not a CSV file (not UTF-8 text)"]) from None
-        try:
-            target = parse_trajectory_csv(text, name)
+            target = parse_flight(raw, name, topic, MAX_UPLOAD_INFLATED_BYTES)
         except ScenarioError as exc:
             raise ApiError(422, [str(exc)]) from None
         return m.set_scenario_csv(session_id, target)
@@ -608,12 +615,27 @@ async def log_csv(session_id: str, m: Manager, request: Request) -> Response:
     responses={**LOG_RESPONSES, 200: {"content": {"application/octet-stream": {}}}},
     response_class=Response,
 )
-async def log_mcap(session_id: str, m: Manager, request: Request) -> Response:
+async def log_mcap(
+    session_id: str,
+    m: Manager,
+    request: Request,
+    profile: Annotated[
+        str,
+        Query(
+            pattern="^(json|ros2)$",
+            description="json: JSON channels with JSON schemas; ros2: a ROS 2 bag "
+            "(PoseStamped, Twist, DiagnosticArray, CDR with their .msg schemas)",
+        ),
+    ] = "json",
+) -> Response:
     info = _info(m, session_id)
     downloads = _downloads(request)
     log = info.view.log
+    # ros2: a ROS 2 bag of the commanded Twist with the session's vehicle (app.ros2.bags)
+    vehicle = info.record.settings.options.to_run_spec().vehicle if profile == "ros2" else None
+    kind = "ros2" if profile == "ros2" else "mcap"
     return StreamingResponse(
-        downloads.stream("mcap", list(log.blocks()), log.names, _provenance(m, info)),
+        downloads.stream(kind, list(log.blocks()), log.names, _provenance(m, info), vehicle),
         media_type="application/octet-stream",
         headers=_log_headers(m, info, "mcap"),
     )

@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from app.live.runlog import csv_pieces, mcap_pieces
+from app.live.runlog import N_LOG, csv_pieces, mcap_pieces
 
 PIECE_BYTES = 256 * 1024
 """A built file goes out in pieces of this size."""
@@ -39,12 +39,19 @@ def build_file(
     blocks: Sequence[np.ndarray],
     names: Sequence[tuple[str, ...]],
     metadata: dict[str, dict[str, str]],
+    vehicle: Any = None,
 ) -> bytes:
-    """The whole file of a run log (in a worker process): kind "csv" or "mcap"."""
+    """The whole file of a run log (in a worker process): kind "csv", "mcap" (JSON
+    channels) or "ros2" (a ROS 2 bag, app.ros2.bags, with the session's vehicle)."""
     if kind == "csv":
         return b"".join(csv_pieces(blocks, names))
     if kind == "mcap":
         return b"".join(mcap_pieces(blocks, names, metadata))
+    if kind == "ros2":
+        from app.ros2.bags import write_runlog
+
+        rows = np.concatenate(list(blocks)) if blocks else np.zeros((0, N_LOG))
+        return write_runlog(rows, names, metadata, vehicle)
     raise ValueError(f"unknown kind of run-log file {kind!r}")
 
 
@@ -94,12 +101,15 @@ class Downloads:
         blocks: Sequence[np.ndarray],
         names: Sequence[tuple[str, ...]],
         metadata: dict[str, dict[str, str]] | None = None,
+        vehicle: Any = None,
     ) -> AsyncIterator[bytes]:
         """The file, built in a worker process, in pieces (an admitted download: admit()
         first; its count is given back when it ends, served or not)."""
         future = None
         try:
-            future = self._executor().submit(build_file, kind, list(blocks), names, metadata or {})
+            future = self._executor().submit(
+                build_file, kind, list(blocks), names, metadata or {}, vehicle
+            )
             data = await asyncio.wrap_future(future)
             view = memoryview(data)
             for i in range(0, len(view), PIECE_BYTES):
