@@ -475,7 +475,7 @@ def test_a_tuning_job_from_the_page_ends_with_its_result_as_the_draft(
     page.wait_for_function(
         "() => (window.__tune.job && window.__tune.done === window.__tune.job.id)"
         " || document.getElementById('tune-status').classList.contains('error')",
-        timeout=180_000,
+        timeout=600_000,  # a loaded machine: alone it takes seconds
     )
     assert (
         js(page, "document.getElementById('tune-status').classList.contains('error')") is False

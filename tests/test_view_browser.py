@@ -118,7 +118,7 @@ def test_the_viewer_loads_in_headless_chromium_renders_and_follows_the_simulatio
     playwright_api = pytest.importorskip("playwright.sync_api")
     from PIL import Image
 
-    base, view, commands = served_view
+    base, view, _commands = served_view
     requests: list[str] = []
     with (
         tempfile.TemporaryDirectory() as profile,
@@ -137,8 +137,17 @@ def test_the_viewer_loads_in_headless_chromium_renders_and_follows_the_simulatio
             page.on("request", lambda r: requests.append(r.url))
             page.goto(f"{base}/viser/s1/", wait_until="load", timeout=30_000)
             page.wait_for_selector("canvas", state="attached", timeout=30_000)
+            # The panel floats minimized (the page's bar holds the session's controls): opened,
+            # it shows the status, which follows the frames, and the camera's two controls.
             page.wait_for_function(
-                "document.body.innerText.includes('cell-')", timeout=30_000, polling=200
+                "() => document.body.innerText.includes('session s1')", timeout=30_000
+            )
+            # (the mouse itself: the software renderer keeps the page too busy for "stable")
+            box = page.get_by_text("session s1").first.bounding_box()
+            assert box is not None
+            page.mouse.click(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+            page.wait_for_function(
+                "() => document.body.innerText.includes('cell-')", timeout=30_000, polling=200
             )
             assert view.has_clients
 
@@ -150,7 +159,8 @@ def test_the_viewer_loads_in_headless_chromium_renders_and_follows_the_simulatio
                 timeout=10_000,
                 polling=200,
             )
-            assert "Start" in first and "Scenario" in first and "Controller" in first
+            assert "Follow" in first and "Fit" in first
+            assert "Scenario" not in first and "Controller" not in first  # the bar's, not here
 
             # The largest canvas is the scene's (viser also keeps small helper canvases).
             width, height = page.evaluate(
@@ -158,11 +168,14 @@ def test_the_viewer_loads_in_headless_chromium_renders_and_follows_the_simulatio
                 ".map(c => [c.width, c.height]).sort((a, b) => b[0] * b[1] - a[0] * a[1])[0]"
             )
             assert width > 500 and height > 300
-            # A click in the panel comes back through the proxy as a command.
-            page.get_by_role("button", name="Reset").click()
+            # A click in the panel comes back through the proxy: Follow off frees the camera.
+            assert view.follow
+            box = page.get_by_label("Follow").bounding_box()
+            assert box is not None
+            page.mouse.click(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
             deadline = time.monotonic() + 10
-            while ("reset", {}) not in commands:
-                assert time.monotonic() < deadline, f"no reset command, got {commands}"
+            while view.follow:
+                assert time.monotonic() < deadline, "Follow stayed on"
                 page.wait_for_timeout(50)
 
             # Software rendering is announced by a toast: close it, the screenshot shows the scene.
