@@ -21,8 +21,13 @@ def _subcommands() -> list[str]:
 def test_an_unknown_flag_prints_the_subcommands_usage(
     command: str, capsys: pytest.CaptureFixture[str]
 ) -> None:
+    # The subcommand's required flags given (any text), so that the unknown one is what is told.
+    sub = next(
+        a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction)
+    ).choices[command]
+    required = [a.option_strings[0] for a in sub._actions if a.required and a.option_strings]
     with pytest.raises(SystemExit) as exc:
-        main([command, "--no-such-flag", "1"])
+        main([command, *(x for flag in required for x in (flag, "x")), "--no-such-flag", "1"])
     assert exc.value.code == 2
     err = capsys.readouterr().err
     assert err.startswith(f"usage: expertpid {command} ")
