@@ -17,16 +17,27 @@ from pydantic import BaseModel
 
 from app.access import announce_mode
 from app.api import compare, exercises, health, kbs, meta, sessions, tune
+from app.clients import ClientIdentity, ClientIds, Holdings, announce_ids
+from app.csp import policy_for
 from app.errors import StrictJSONResponse, install_error_handlers
 from app.exercises import ResultsBook, load_exercises
 from app.live.loop import TickLoop
 from app.live.sessions import SessionManager, UnknownSession
 from app.live.telemetry import TelemetryHub
-from app.middleware import BodySizeLimit, HeadAsGet
+from app.middleware import (
+    BodySizeLimit,
+    HeadAsGet,
+    HostCheck,
+    OriginCheck,
+    SecurityHeaders,
+    TrustedProxies,
+    default_allowed_hosts,
+)
 from app.page import install_page
+from app.replicas import check_settings, make_id
 from app.schemas import KnowledgeBaseWrite
 from app.settings import Settings
-from app.tune.jobs import TuneJobs
+from app.tune.jobs import ACTIVE, TuneJobs
 from app.version import PROJECT_VERSION
 from kb.store import KnowledgeBaseStore
 
@@ -82,8 +93,30 @@ def _viewer_router(app: FastAPI) -> APIRouter | None:
     return router
 
 
+def _install_guards(app: FastAPI, settings: Settings) -> None:
+    """Around everything else, Starlette's error middleware included (so that every answer,
+    a 500 too, carries the headers): the security headers, the trusted proxies, the Host
+    and Origin checks, the client's id (outermost first)."""
+    ids = ClientIds.from_settings(settings)
+    policy = policy_for(viewer=settings.scene_view)
+    hosts = default_allowed_hosts(settings.host, settings.allowed_hosts)
+    build = app.build_middleware_stack
+
+    def build_guarded() -> Any:
+        inner: Any = ClientIdentity(build(), ids, settings.root_path)
+        inner = OriginCheck(inner, settings.allowed_origins)
+        inner = HostCheck(inner, hosts)
+        inner = TrustedProxies(inner, settings.trusted_proxies)
+        return SecurityHeaders(inner, policy)
+
+    app.build_middleware_stack = build_guarded  # type: ignore[method-assign]
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or Settings()
+    problems = check_settings(settings)
+    if problems:
+        raise ValueError("; ".join(problems))
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -93,10 +126,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         try:
             await to_thread.run_sync(store.migrate)
             announce_mode(settings)
+            announce_ids(settings)
             app.state.exercises = await to_thread.run_sync(load_exercises, settings.exercises_dir)
             app.state.store = store
             app.state.validation_limiter = CapacityLimiter(settings.validation_threads)
-            app.state.tune_jobs = TuneJobs(settings.tune_max_jobs)
+            tune_jobs = TuneJobs(
+                settings.tune_max_jobs, per_client=None, new_id=make_id(settings, 8)
+            )
+            app.state.tune_jobs = tune_jobs
             await to_thread.run_sync(warm_up, settings.live_dt_s)
             manager = SessionManager(
                 settings.live_dt_s,
@@ -105,6 +142,26 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 telemetry_hz=settings.telemetry_hz,
                 log_minutes=settings.log_minutes,
                 make_view=scene_view_factory() if settings.scene_view else None,
+                new_id=make_id(settings),
+            )
+            app.state.session_holdings = Holdings(
+                "live sessions",
+                settings.client_max_sessions,
+                settings.address_max_sessions,
+                ("EXPERTPID_CLIENT_MAX_SESSIONS", "EXPERTPID_ADDRESS_MAX_SESSIONS"),
+                alive=lambda sid: sid in manager.sessions,
+            )
+
+            def job_alive(job_id: str) -> bool:
+                job = tune_jobs.get(job_id)
+                return job is not None and job.state in ACTIVE
+
+            app.state.tune_holdings = Holdings(
+                "tuning jobs",
+                settings.client_max_tune_jobs,
+                settings.address_max_tune_jobs,
+                ("EXPERTPID_CLIENT_MAX_TUNE_JOBS", "EXPERTPID_ADDRESS_MAX_TUNE_JOBS"),
+                alive=job_alive,
             )
 
             def on_watchers(session_id: str, n: int) -> None:
@@ -156,6 +213,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(tune.router)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
     app.add_middleware(HeadAsGet)
+    _install_guards(app, settings)
     return app
 
 

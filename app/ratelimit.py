@@ -1,9 +1,13 @@
-"""Rates per client address: a token bucket for each, refused with 429 and Retry-After.
+"""Rates per client and per address: token buckets, refused with 429 and Retry-After.
 
 A bucket holds up to `burst` tokens and gains `rate_per_s` a second; each request takes one.
-The defaults (app.settings) let a class of 60 behind one NAT work from one address. Behind a
-reverse proxy the address is the one uvicorn takes from X-Forwarded-For, for proxies listed in
-FORWARDED_ALLOW_IPS (uvicorn's setting; 127.0.0.1 by default).
+Runs (exercise checks, compare, sweep) take one from the client's bucket (app.clients: the
+browser's signed id, else its address) and one from its address's, a looser backstop; session
+creation takes one from the address's (the sessions a client holds at once are app.clients'
+quota). The defaults (app.settings) let a class of 60 behind one NAT work from one address,
+without one student's clicks using up the class's share. Behind a reverse proxy the address
+is the one a proxy listed in EXPERTPID_TRUSTED_PROXIES names in X-Forwarded-For
+(app.middleware.TrustedProxies); from any other peer the header is ignored.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ from typing import Any
 from fastapi import Depends, Request
 
 from app.access import is_instructor
+from app.clients import client_address, client_of
 from app.errors import ApiError, Problem
 from app.settings import Settings
 
@@ -70,10 +75,6 @@ class TokenBucket:
         return len(self._buckets)
 
 
-def client_address(request: Request) -> str:
-    return request.client.host if request.client is not None else "unknown"
-
-
 def _bucket(request: Request, name: str) -> TokenBucket:
     state = request.app.state
     buckets: dict[str, TokenBucket] | None = getattr(state, "rate_buckets", None)
@@ -85,13 +86,26 @@ def _bucket(request: Request, name: str) -> TokenBucket:
         per_min, burst = {
             "session": (settings.session_rate_per_min, settings.session_burst),
             "check": (settings.check_rate_per_min, settings.check_burst),
+            "client-check": (settings.client_check_rate_per_min, settings.client_check_burst),
         }[name]
         bucket = buckets[name] = TokenBucket(per_min / 60.0, burst)
     return bucket
 
 
-def rate_limited(name: str, what: str, setting: str) -> Any:
-    """A route dependency: one token of the bucket `name` per request from an address. The
+def _refused(wait: float, what: str, whose: str, setting: str) -> ApiError:
+    return ApiError(
+        429,
+        [f"(request): too many {what} from {whose}; try again in {math.ceil(wait)} s "
+         f"(the limit is {setting})"],
+        {"Retry-After": str(max(1, math.ceil(wait)))},
+    )  # fmt: skip
+
+
+def rate_limited(
+    name: str, what: str, setting: str, per_client: tuple[str, str] | None = None
+) -> Any:
+    """A route dependency: one token of the bucket `name` per request from an address, and
+    first, with per_client = (bucket, setting), one of the client's own bucket. The
     instructor (when a token is configured) is not limited."""
 
     def check(request: Request) -> None:
@@ -100,14 +114,15 @@ def rate_limited(name: str, what: str, setting: str) -> Any:
             settings, request.headers.get("authorization")
         ):
             return
+        if per_client is not None:
+            client = client_of(request)
+            if client.id is not None:  # without an id the address's bucket is the client's
+                wait = _bucket(request, per_client[0]).take(client.key)
+                if wait > 0.0:
+                    raise _refused(wait, what, "your browser", per_client[1])
         wait = _bucket(request, name).take(client_address(request))
         if wait > 0.0:
-            raise ApiError(
-                429,
-                [f"(request): too many {what} from your address; try again in "
-                 f"{math.ceil(wait)} s (the limit is {setting})"],
-                {"Retry-After": str(max(1, math.ceil(wait)))},
-            )  # fmt: skip
+            raise _refused(wait, what, "your address", setting)
 
     return Depends(check)
 
@@ -119,7 +134,14 @@ CHECK_RATE = rate_limited(
     "check",
     "runs (exercise checks, compare, sweep)",
     "EXPERTPID_CHECK_RATE_PER_MIN, EXPERTPID_CHECK_BURST",
+    per_client=(
+        "client-check",
+        "EXPERTPID_CLIENT_CHECK_RATE_PER_MIN, EXPERTPID_CLIENT_CHECK_BURST",
+    ),
 )
 RATE_RESPONSES: dict[int | str, dict[str, Any]] = {
-    429: {"model": Problem, "description": "Too many requests from this address (Retry-After)"},
+    429: {
+        "model": Problem,
+        "description": "Too many requests from this client or address (Retry-After)",
+    },
 }

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 import sys
 
 import uvicorn
@@ -11,6 +12,7 @@ from sqlalchemy.exc import SQLAlchemyError
 
 from app.main import create_app
 from app.protocol import guarded_protocol
+from app.replicas import check_settings
 from app.settings import ENV_PREFIX, Settings
 from kb.store import KnowledgeBaseStore, StoreError, normalize_db_url
 
@@ -53,6 +55,11 @@ def serve(host: str | None = None, port: int | None = None, db_url: str | None =
             name = ENV_PREFIX + "_".join(str(p) for p in err["loc"]).upper()
             print(f"expertpid: error: {name}: {err['msg']}", file=sys.stderr)
         return 2
+    problems = check_settings(settings)
+    for problem in problems:
+        print(f"expertpid: error: {problem}", file=sys.stderr)
+    if problems:
+        return 2
     try:
         normalize_db_url(settings.database_url())
     except StoreError as exc:
@@ -78,6 +85,12 @@ def serve(host: str | None = None, port: int | None = None, db_url: str | None =
             f"expertpid: error: {settings.database_url()}: cannot use it: {first}", file=sys.stderr
         )
         return 2
+    if os.environ.get("FORWARDED_ALLOW_IPS"):
+        print(
+            "expertpid: FORWARDED_ALLOW_IPS is ignored: name the proxies whose "
+            "X-Forwarded-For is believed in EXPERTPID_TRUSTED_PROXIES",
+            file=sys.stderr,
+        )
     app = create_app(settings)
     config = uvicorn.Config(
         app,
@@ -85,6 +98,9 @@ def serve(host: str | None = None, port: int | None = None, db_url: str | None =
         port=settings.port,
         log_level=settings.log_level.lower(),
         root_path=settings.root_path,
+        # One rule for X-Forwarded-For: the app's (EXPERTPID_TRUSTED_PROXIES, applied by
+        # app.middleware.TrustedProxies); uvicorn's own would trust 127.0.0.1 by default.
+        proxy_headers=False,
         http=guarded_protocol(
             settings.header_timeout_s, settings.body_timeout_s, connection_bound(settings)
         ),

@@ -6,13 +6,17 @@ file in the working directory; ``expertpid serve`` flags override them.
 
 from __future__ import annotations
 
+import ipaddress
+import re
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import Field, SecretStr, field_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 ENV_PREFIX = "EXPERTPID_"
+CommaList = Annotated[list[str], NoDecode]
+"""A list set as one comma-separated variable (EXPERTPID_TRUSTED_PROXIES=10.0.0.0/8,::1)."""
 DB_FILE_NAME = "expertpid.db"
 EXERCISES_DIR = Path(__file__).resolve().parent.parent / "exercises"
 
@@ -136,7 +140,109 @@ class Settings(BaseSettings):
     )
     exercises_dir: Path = Field(EXERCISES_DIR, description="where the exercise files are")
 
-    @field_validator("instructor_token", mode="before")
+    # --- who the client is, and its share (app/clients.py, app/ratelimit.py) ---------------
+    client_secret: SecretStr | None = Field(
+        None,
+        description="key of the signed cookie that names each browser (HMAC); unset: one is "
+        "generated at start (ids then last until a restart). Replicas must share one",
+    )
+    client_max_sessions: int = Field(
+        2, ge=1, le=10_000, description="live sessions one client (browser) holds at once"
+    )
+    address_max_sessions: int = Field(
+        60,
+        ge=1,
+        le=10_000,
+        description="live sessions all clients of one address hold at once (a class behind "
+        "one NAT); below EXPERTPID_MAX_SESSIONS, so one address cannot take every session",
+    )
+    client_max_tune_jobs: int = Field(
+        1, ge=1, le=64, description="tuning jobs one client runs (or queues) at once"
+    )
+    address_max_tune_jobs: int = Field(
+        4, ge=1, le=64, description="tuning jobs all clients of one address run at once"
+    )
+    client_check_rate_per_min: float = Field(
+        30.0,
+        gt=0,
+        description="exercise checks, compares and sweeps one client may ask for per minute",
+    )
+    client_check_burst: int = Field(
+        10, ge=1, description="exercise checks, compares and sweeps one client may ask for at once"
+    )
+
+    # --- cross-site protection (app/middleware.py) ------------------------------------------
+    trusted_proxies: CommaList = Field(
+        default_factory=list,
+        description="addresses or networks (CIDR) of reverse proxies whose X-Forwarded-For and "
+        "X-Forwarded-Proto are believed; empty: none, the peer is the client",
+    )
+    allowed_origins: CommaList = Field(
+        default_factory=list,
+        description="origins (scheme://host[:port]) besides the page's own whose browsers may "
+        "send state-changing requests and open websockets",
+    )
+    allowed_hosts: CommaList | None = Field(
+        None,
+        description="Host names served (a name matches any port; *.example.org a domain; * "
+        "any); unset: the loopback names when bound to loopback, any host otherwise",
+    )
+
+    # --- several replicas behind nginx (app/replicas.py) -------------------------------------
+    replica_urls: CommaList = Field(
+        default_factory=list,
+        description="every replica's own base URL, in the order of nginx's upstream block; "
+        "empty: this server is alone",
+    )
+    replica_index: int = Field(
+        0, ge=0, le=255, description="this replica's place in EXPERTPID_REPLICA_URLS (from 0)"
+    )
+
+    @field_validator("trusted_proxies", "allowed_origins", "replica_urls", mode="before")
+    @classmethod
+    def _comma_list(cls, v: object) -> object:
+        if isinstance(v, str):
+            return [part.strip() for part in v.split(",") if part.strip()]
+        return v
+
+    @field_validator("allowed_hosts", mode="before")
+    @classmethod
+    def _host_list(cls, v: object) -> object:
+        if isinstance(v, str):
+            parts = [part.strip().lower() for part in v.split(",") if part.strip()]
+            return parts or None
+        return v
+
+    @field_validator("trusted_proxies", mode="after")
+    @classmethod
+    def _networks(cls, v: list[str]) -> list[str]:
+        for entry in v:
+            try:
+                ipaddress.ip_network(entry, strict=False)
+            except ValueError:
+                raise ValueError(f"{entry!r} is not an address or a network (CIDR)") from None
+        return v
+
+    @field_validator("allowed_origins", mode="after")
+    @classmethod
+    def _origins(cls, v: list[str]) -> list[str]:
+        out = []
+        for entry in v:
+            origin = entry.lower().rstrip("/")
+            if not re.fullmatch(r"https?://[^/\s?#@]+", origin):
+                raise ValueError(f"{entry!r} is not an origin (scheme://host[:port])")
+            out.append(origin)
+        return out
+
+    @field_validator("replica_urls", mode="after")
+    @classmethod
+    def _urls(cls, v: list[str]) -> list[str]:
+        for entry in v:
+            if not re.fullmatch(r"https?://[^/\s?#@]+(/\S*)?", entry):
+                raise ValueError(f"{entry!r} is not a base URL (http://host:port)")
+        return [entry.rstrip("/") for entry in v]
+
+    @field_validator("instructor_token", "client_secret", mode="before")
     @classmethod
     def _blank_is_none(cls, v: object) -> object:
         if isinstance(v, str):

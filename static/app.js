@@ -55,7 +55,7 @@ class Lab {
     this.plots.clear();
     this.sessionChanged(s);
     if (this.features?.viewer) $("viewer").src = href(s.viewer_url);
-    else $("viewer").srcdoc = "<p style='font:14px system-ui;padding:1em'>The 3D view is not installed on this server (viser).</p>";
+    else $("viewer").srcdoc = "<p>The 3D view is not installed on this server (viser).</p>";
     $("csv").href = href(`/api/sessions/${s.id}/log.csv`);
     this.connect();
   }
@@ -81,6 +81,8 @@ class Lab {
   }
 
   bindBar() {
+    // The bar is a form for its labels; it is never submitted (no inline handler: the CSP).
+    $("bar").addEventListener("submit", (e) => e.preventDefault());
     const act = (name) => async () => {
       const r = await call("POST", `/api/sessions/${this.session.id}/${name}`);
       if (!r.ok) { this.message(r.problems.join("; "), true); return; }

@@ -23,13 +23,16 @@ MAX_EXAMPLES = int(os.environ.get("EXPERTPID_FUZZ_EXAMPLES", "40"))
 DERANDOMIZE = os.environ.get("EXPERTPID_FUZZ_RANDOM") != "1"
 
 _tmp = tempfile.TemporaryDirectory(prefix="expertpid-fuzz-")
-# The fuzzer is one address sending thousands of requests: the per-address rates (tested in
-# test_limits.py) are set out of its way.
+# The fuzzer is one client sending thousands of requests: the per-client and per-address
+# rates and quotas (tested in test_limits.py and test_clients.py) are set out of its way.
 app = create_app(
     Settings(
         db_url=f"sqlite:///{Path(_tmp.name) / 'fuzz.db'}",
         session_burst=1_000_000,
         check_burst=1_000_000,
+        client_check_burst=1_000_000,
+        client_max_sessions=10_000,
+        address_max_sessions=10_000,
     )
 )
 # A request the schema allows may still be refused for reasons JSON Schema cannot state: the

@@ -60,7 +60,9 @@ SOLUTIONS = {
 @pytest.fixture(scope="module")
 def client(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClient]:
     db = tmp_path_factory.mktemp("ex") / "lib.db"
-    settings = Settings(db_url=f"sqlite:///{db}", scene_view=False, instructor_token=TOKEN)
+    # One client plays every student of the module: its own share of checks is theirs.
+    settings = Settings(db_url=f"sqlite:///{db}", scene_view=False, instructor_token=TOKEN,
+                        client_check_burst=1000)  # fmt: skip
     with TestClient(create_app(settings)) as c:
         yield c
 

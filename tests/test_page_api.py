@@ -24,7 +24,9 @@ ROOT = Path(__file__).resolve().parent.parent
 @pytest.fixture(scope="module")
 def client(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClient]:
     path = tmp_path_factory.mktemp("page") / "kb.db"
-    with TestClient(create_app(Settings(db_url=f"sqlite:///{path}", scene_view=False))) as c:
+    # One client runs every compare and sweep of the module: its own share of runs is raised.
+    settings = Settings(db_url=f"sqlite:///{path}", scene_view=False, client_check_burst=1000)
+    with TestClient(create_app(settings)) as c:
         yield c
 
 

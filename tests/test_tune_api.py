@@ -55,12 +55,13 @@ def test_a_job_runs_stores_a_version_and_has_a_report(client: TestClient) -> Non
 
 
 def test_cancel_keeps_the_best_so_far_and_one_job_per_client(client: TestClient) -> None:
+    client.get("/")  # as a browser does: the page first, which gives it its client id
     r = client.post("/api/tune", json={"scenarios": ["rear"], "budget": 5000, "duration_s": 20})
     assert r.status_code == 202
     job_id = r.json()["id"]
     second = client.post("/api/tune", json=SMALL)
-    assert second.status_code == 409
-    assert "one tuning job at a time per client" in second.json()["problems"][0]
+    assert second.status_code == 429 and int(second.headers["retry-after"]) >= 1
+    assert "EXPERTPID_CLIENT_MAX_TUNE_JOBS" in second.json()["problems"][0]
     assert client.delete(f"/api/tune/{job_id}").status_code == 202
     done = wait(client, job_id)
     assert done["state"] == "cancelled"

@@ -6,7 +6,7 @@ from __future__ import annotations
 from typing import Annotated, Any
 
 from anyio import CapacityLimiter, to_thread
-from fastapi import APIRouter, Path, Request
+from fastapi import APIRouter, Path, Request, Response
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from app.access import INSTRUCTOR_RESPONSES, InstructorOnly
@@ -22,6 +22,7 @@ from app.exercises import (
 )
 from app.live.sessions import KnowledgeBase, SessionManager, UnknownSession
 from app.ratelimit import CHECK_RATE, RATE_RESPONSES
+from app.replicas import peer_items
 
 router = APIRouter(prefix="/api/exercises", tags=["exercises"], responses=COMMON_RESPONSES)
 
@@ -91,8 +92,10 @@ async def list_exercises(request: Request) -> dict[str, list[dict[str, Any]]]:
     dependencies=[InstructorOnly],
     responses=INSTRUCTOR_RESPONSES,
 )
-async def list_results(request: Request) -> dict[str, list[dict[str, Any]]]:
-    return {"items": results_of(request).all()}
+async def list_results(request: Request, response: Response) -> dict[str, list[dict[str, Any]]]:
+    """With several replicas, the results kept on every replica (app.replicas)."""
+    peers = await peer_items(request, response, "/api/exercises/results")
+    return {"items": results_of(request).all() + peers}
 
 
 @router.get("/{exercise_id}", summary="One exercise", responses=NOT_FOUND)

@@ -13,6 +13,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from app.access import INSTRUCTOR_RESPONSES, InstructorOnly
 from app.api.kbs import _document_from_body, _parse_json_body, off_the_loop
+from app.clients import Claim, session_quota
 from app.errors import BODY_RESPONSES, COMMON_RESPONSES, ApiError, Problem, problem_response
 from app.live.runlog import write_csv, write_mcap
 from app.live.sessions import (
@@ -30,6 +31,7 @@ from app.live.sessions import (
 from app.live.telemetry import TelemetryHub
 from app.options import RunOptions
 from app.ratelimit import SESSION_RATE
+from app.replicas import peer_items
 from app.version import PROJECT_VERSION
 from kb.document import KnowledgeBaseDocument, default_document, error_location
 from kb.store import DEFAULT_KB_ID, KnowledgeBaseStore, NotFound
@@ -260,12 +262,18 @@ async def _json_object(request: Request, optional: bool = False) -> dict[str, An
     responses={
         429: {
             "model": Problem,
-            "description": "Too many sessions, or too many created from this address (Retry-After)",
+            "description": "Too many sessions: on the server, held by this client or its "
+            "address, or created from this address (Retry-After)",
         }
     },
     openapi_extra={"requestBody": {**_body_schema(SessionCreate), "required": False}},
 )
-async def create_session(m: Manager, request: Request, response: Response) -> SessionRead:
+async def create_session(
+    m: Manager,
+    request: Request,
+    response: Response,
+    claim: Annotated[Claim, Depends(session_quota)],
+) -> SessionRead:
     """Fields are `expertpid run`'s options, all optional with the CLI's defaults, plus
     kb_id / kb_version and real_time_factor (no body: all defaults). The answer names the
     viewer URL."""
@@ -284,6 +292,7 @@ async def create_session(m: Manager, request: Request, response: Response) -> Se
             [f"(request): {m.max_sessions} live sessions are running; try again later"],
             {"Retry-After": str(exc.retry_after_s)},
         ) from None
+    claim.hold(s.id)
     response.headers["Location"] = f"{request.scope.get('root_path', '')}/api/sessions/{s.id}"
     return _read(m, s)
 
@@ -313,9 +322,10 @@ class SessionList(BaseModel):
     dependencies=[InstructorOnly],
     responses=INSTRUCTOR_RESPONSES,
 )
-async def list_sessions(m: Manager, request: Request) -> SessionList:
+async def list_sessions(m: Manager, request: Request, response: Response) -> SessionList:
     """With an instructor token configured, it is needed here (students see their own
-    sessions only, by id); without one the app is open and so is this list."""
+    sessions only, by id); without one the app is open and so is this list. With several
+    replicas, those of every replica (app.replicas)."""
     book = getattr(request.app.state, "exercise_results", None)
     wall, now = time.time(), m.clock()
     with m.lock:
@@ -329,6 +339,8 @@ async def list_sessions(m: Manager, request: Request) -> SessionList:
             )
             for s in m.sessions.values()
         ]  # fmt: skip
+    peers = await peer_items(request, response, "/api/sessions")
+    items += [SessionSummary.model_validate(item) for item in peers]
     return SessionList(items=items)
 
 

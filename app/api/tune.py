@@ -3,7 +3,8 @@
 pushes each change of it), `DELETE /api/tune/{id}` (or `POST
 .../cancel`) cancels it, keeping the best found so far, `GET /api/tune/{id}/report` is its
 report (Markdown; the plots under `.../report/{name}.png`). The search runs in a worker thread
-(app.tune.jobs); one job at a time per client address, EXPERTPID_TUNE_MAX_JOBS at once."""
+(app.tune.jobs); EXPERTPID_CLIENT_MAX_TUNE_JOBS at a time per client (app.clients),
+EXPERTPID_TUNE_MAX_JOBS at once."""
 
 from __future__ import annotations
 
@@ -13,12 +14,13 @@ import math
 from typing import Annotated, Any, Literal
 
 from anyio import to_thread
-from fastapi import APIRouter, Request, Response, WebSocket, WebSocketDisconnect
+from fastapi import APIRouter, Depends, Request, Response, WebSocket, WebSocketDisconnect
 from fastapi.responses import FileResponse, PlainTextResponse
 from pydantic import BaseModel, ConfigDict, Field
 
 from app.access import require_instructor
 from app.api.deps import Store, quote_etag
+from app.clients import Claim, client_key, tune_quota
 from app.errors import BODY_RESPONSES, COMMON_RESPONSES, ApiError, Problem
 from app.tune.jobs import Busy, Job, TuneJobs
 from app.tune.objective import Weights
@@ -34,8 +36,11 @@ JOB_NOT_FOUND: dict[int | str, dict[str, Any]] = {
 START_RESPONSES: dict[int | str, dict[str, Any]] = {
     **JOB_NOT_FOUND,
     **BODY_RESPONSES,
-    409: {"model": Problem, "description": "This client's previous job is still running"},
-    429: {"model": Problem, "description": "The server runs as many jobs as it may at once"},
+    429: {
+        "model": Problem,
+        "description": "This client (or its address) runs its share of jobs, or the server "
+        "as many as it may at once (Retry-After)",
+    },
 }
 
 Weight = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
@@ -138,7 +143,8 @@ def _summary(result: TuneResult, doc: Any, stored: Any) -> dict[str, Any]:
 
 @router.post("", status_code=202, summary="start a tuning job", responses=START_RESPONSES)
 async def start_tune(body: TuneRequest, request: Request, response: Response,
-                     store: Store) -> dict[str, Any]:  # fmt: skip
+                     store: Store,
+                     claim: Annotated[Claim, Depends(tune_quota)]) -> dict[str, Any]:  # fmt: skip
     settings = request.app.state.settings
     if body.store:  # a write to the shared library: the instructor's, when a token is set
         require_instructor(request)
@@ -170,13 +176,13 @@ async def start_tune(body: TuneRequest, request: Request, response: Response,
             write_report(job.report_dir, stored.document, result, baseline)
         return result, _summary(result, doc, saved)
 
-    client = request.client.host if request.client else "unknown"
     try:
-        job = get_jobs(request).start(client, spec.budget, work, body.report)
+        job = get_jobs(request).start(client_key(request), spec.budget, work, body.report)
     except Busy as exc:
         status = 409 if exc.per_client else 429
         raise ApiError(status, [f"(request): {exc.reason}"], headers={"Retry-After": "5"}) from None
-    response.headers["Location"] = f"/api/tune/{job.id}"
+    claim.hold(job.id)
+    response.headers["Location"] = f"{request.scope.get('root_path', '')}/api/tune/{job.id}"
     return job.snapshot()
 
 

@@ -242,8 +242,10 @@ class SessionManager:
         publish: Callable[[Outgoing], None] | None = None,
         make_view: Callable[[str, Callable[[str, dict[str, Any]], None]], Any] | None = None,
         clock: Callable[[], float] = time.monotonic,
+        new_id: Callable[[], str] = lambda: secrets.token_urlsafe(12),
     ) -> None:
         self.dt_s = dt_s
+        self.new_id = new_id  # app.replicas.make_id: ids that nginx routes to this replica
         self.max_sessions = max_sessions
         self.idle_s = idle_s
         self.telemetry_hz = telemetry_hz
@@ -322,7 +324,7 @@ class SessionManager:
             slot = self.pool.add(case, active=False)
             if self.pool.capacity > len(self._steps):
                 self._steps = np.zeros(self.pool.capacity, dtype=np.int64)
-            sid = secrets.token_urlsafe(12)
+            sid = self.new_id()
             s = Session(sid, slot, opts, real_time_factor, kb, case, RunLog(self.log_rows),
                         last_seen=self.clock())  # fmt: skip
             self.sessions[sid] = s

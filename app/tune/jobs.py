@@ -73,9 +73,19 @@ Work = Callable[[Job, Callable[[Progress], None]], tuple[TuneResult, dict[str, A
 
 
 class TuneJobs:
-    def __init__(self, max_running: int = 1, keep: int = 100) -> None:
+    def __init__(
+        self,
+        max_running: int = 1,
+        keep: int = 100,
+        per_client: int | None = 1,
+        new_id: Callable[[], str] = lambda: secrets.token_hex(8),
+    ) -> None:
+        """per_client: jobs one client may run at once (None: not limited here; the web app
+        applies its per-client quota, app.clients); new_id: the job ids (app.replicas)."""
         self.max_running = max_running
         self.keep = keep
+        self.per_client = per_client
+        self.new_id = new_id
         self._jobs: OrderedDict[str, Job] = OrderedDict()
         self._lock = threading.Lock()
 
@@ -88,7 +98,7 @@ class TuneJobs:
         with self._lock:
             active = [j for j in self._jobs.values() if j.state in ACTIVE]
             mine = [j for j in active if j.client == client]
-            if mine:
+            if self.per_client is not None and len(mine) >= self.per_client:
                 raise Busy(
                     f"one tuning job at a time per client: job {mine[0].id} is {mine[0].state}",
                     True,
@@ -99,7 +109,7 @@ class TuneJobs:
                     "try again when one has finished",
                     False,
                 )
-            job = Job(secrets.token_hex(8), client, budget)
+            job = Job(self.new_id(), client, budget)
             if with_report:
                 job.report_dir = Path(tempfile.mkdtemp(prefix="expertpid-tune-"))
             self._jobs[job.id] = job
