@@ -5,8 +5,11 @@
 - A session's 3D view (/viser/{id}/, viser's browser client): one HTML file whose inline
   loader unpacks (zstd in WebAssembly) and then injects the client's script and styles. Its
   scripts are allowed by their sha256 hashes, computed at start from the installed file
-  (`viewer_script_hashes`), plus `'wasm-unsafe-eval'` for the decompressor; its styles,
-  injected at run time by the client's UI library, need `'unsafe-inline'` (styles only).
+  (`viewer_script_hashes`), no other inline script; `'wasm-unsafe-eval'` for the
+  decompressor, and `'unsafe-eval'` because the client's Gaussian-splat sorter (an
+  Emscripten embind module) builds its bindings with `Function(...)` when it loads. Its
+  styles, injected at run time by the client's UI library, need `'unsafe-inline'` (styles
+  only).
 - FastAPI's API docs (/docs, /redoc) load Swagger UI and ReDoc from their CDN with an
   inline script: that policy allows exactly those.
 """
@@ -132,7 +135,7 @@ def page_policy(scope: MutableMapping[str, Any]) -> str:
 
 def viewer_policy(scope: MutableMapping[str, Any], scripts: str) -> str:
     return (
-        f"default-src 'self'; script-src 'self' {scripts} 'wasm-unsafe-eval'; "
+        f"default-src 'self'; script-src 'self' {scripts} 'wasm-unsafe-eval' 'unsafe-eval'; "
         "style-src 'self' 'unsafe-inline'; img-src 'self' data: blob:; font-src 'self' data:; "
         f"connect-src 'self'{_host_sources(scope)} data: blob:; worker-src 'self' blob: data:; "
         f"{_COMMON}"

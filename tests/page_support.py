@@ -115,4 +115,4 @@ def browser_page(width: int = 1280, height: int = 800) -> Iterator[tuple[Any, Pa
 def open_lab(page: Any, base: str) -> None:
     """Load the page and wait until it has its session, its knowledge base and a frame."""
     page.goto(base + "/")
-    page.wait_for_function("window.__lab && window.__lab.ready && window.__lab.frames > 0")
+    page.wait_for_function("() => window.__lab && window.__lab.ready && window.__lab.frames > 0")

@@ -88,13 +88,14 @@ def test_the_token_opens_the_instructors_panel(lab: tuple[Any, Any, str]) -> Non
     page.click("#instructor-use")
     assert page.evaluate("sessionStorage.getItem('expertpid.instructorToken')") == TOKEN
     assert page.evaluate("localStorage.getItem('expertpid.instructorToken')") is None
-    page.wait_for_function("!document.getElementById('instructor').hidden")
+    page.wait_for_function("() => !document.getElementById('instructor').hidden")
     sid = page.evaluate("window.__lab.session.id")
     page.wait_for_selector(f'#sessions-table tr[data-session="{sid}"]')
     row = page.inner_text(f'#sessions-table tr[data-session="{sid}"]')
     assert "(this tab)" in row and "rear" in row
     page.wait_for_function(
-        "[...document.querySelectorAll('#results-table th')].some(th => th.textContent === 'Ada')"
+        "() => [...document.querySelectorAll('#results-table th')]"
+        ".some(th => th.textContent === 'Ada')"
     )
     # The page's own requests now carry the token: a library write goes through.
     assert page.evaluate(post) == 201
@@ -115,6 +116,6 @@ def test_the_token_opens_the_instructors_panel(lab: tuple[Any, Any, str]) -> Non
         )
         assert hit == "teach-shield"
     page.click("#instructor-forget")
-    page.wait_for_function("document.getElementById('instructor').hidden")
+    page.wait_for_function("() => document.getElementById('instructor').hidden")
     assert page.evaluate(post) == 401
     assert base.startswith("http://127.0.0.1")

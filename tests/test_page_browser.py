@@ -62,7 +62,7 @@ def test_the_page_loads_cleanly_with_labelled_inputs(lab: tuple[Any, Any, str]) 
     # Laptop and projector sizes: nothing wider than the window (the grid scrolls inside).
     for width, height in ((1280, 800), (1920, 1080)):
         page.set_viewport_size({"width": width, "height": height})
-        page.wait_for_function(f"window.innerWidth === {width}")
+        page.wait_for_function(f"() => window.innerWidth === {width}")
         assert js(page, "document.documentElement.scrollWidth") <= width
     page.set_viewport_size({"width": 1280, "height": 800})
     # From the keyboard: Tab walks the editor's controls in order; a grid field takes focus.
@@ -81,14 +81,14 @@ def test_the_3d_view_renders_in_its_frame(lab: tuple[Any, Any, str]) -> None:
     page, log, base = lab
     if not httpx.get(base + "/api/page").json()["viewer"]:
         pytest.skip("this server has no 3D view (viser not installed)")
-    page.wait_for_function("document.getElementById('viewer').src.includes('/viser/')")
+    page.wait_for_function("() => document.getElementById('viewer').src.includes('/viser/')")
     frame = page.locator("#viewer").element_handle().content_frame()
     assert frame is not None and f"/viser/{js(page, 'window.__lab.session.id')}/" in frame.url
     # The scene's canvas (viser also keeps small helper canvases), and its panel.
     frame.wait_for_function(
-        "[...document.querySelectorAll('canvas')].some(c => c.width > 300 && c.height > 200)"
+        "() => [...document.querySelectorAll('canvas')].some(c => c.width > 300 && c.height > 200)"
     )
-    frame.wait_for_function("document.body.innerText.includes('Simulation')")
+    frame.wait_for_function("() => document.body.innerText.includes('Simulation')")
     assert log.foreign() == []
 
 
@@ -96,36 +96,36 @@ def test_a_rule_switch_is_marked_on_the_plot(lab: tuple[Any, Any, str]) -> None:
     page, log, _base = lab
     page.click("#start")
     # The rear scenario switches rules within its first two seconds (docs/paper.md).
-    page.wait_for_function("window.__lab.plots.switches.length > 0")
+    page.wait_for_function("() => window.__lab.plots.switches.length > 0")
     mark = js(page, "window.__lab.plots.switches[0]")
     names = [c["name"] for row in js(page, "window.__lab.editor.draft.rules") for c in row]
     assert mark["name"] in names
-    page.wait_for_function(f"window.__lab.charts.u.data[0].at(-1) > {mark['t']}")
+    page.wait_for_function(f"() => window.__lab.charts.u.data[0].at(-1) > {mark['t']}")
     t = js(page, "window.__lab.charts.u.data[0]")
     assert t[0] <= mark["t"] <= t[-1]  # on the plotted time axis
     assert js(page, "window.__lab.charts.u.data.length") == 5  # applied and unsmoothed
     # The cell in force is lit in the grid: the one of the newest frame's rule.
-    page.wait_for_function("""(() => {
+    page.wait_for_function("""() => {
         const r = window.__lab.lastFrame.rule.index, lit = document.querySelector('#grid td.lit');
-        return lit && lit.dataset.cell === `${Math.floor(r / 3)},${r % 3}`; })()""")
+        return lit && lit.dataset.cell === `${Math.floor(r / 3)},${r % 3}`; }""")
     assert log.errors == []
 
 
 def test_an_applied_gain_reaches_the_session_and_its_plot(lab: tuple[Any, Any, str]) -> None:
     page, log, base = lab
     page.select_option("#controller", "expert")  # no blending: the gains are the cell's own
-    page.wait_for_function("window.__lab.session.settings.controller === 'expert'")
+    page.wait_for_function("() => window.__lab.session.settings.controller === 'expert'")
     sid = js(page, "window.__lab.session.id")
     # From t = 0, so that the run does not reach its end (20 s) before the check.
     page.click("#reset")
-    page.wait_for_function("window.__lab.session.t < 1")
+    page.wait_for_function("() => window.__lab.session.t < 1")
     page.click("#start")
-    page.wait_for_function("window.__lab.session.state === 'running'")
+    page.wait_for_function("() => window.__lab.session.state === 'running'")
     for field in page.locator('#grid input[data-path$=".linear.kp"]').all():
         field.fill("0.77")
     page.click("#apply")
-    page.wait_for_function("window.__lab.lastFrame.gains.kp_l === 0.77")
-    page.wait_for_function("window.__lab.charts.gains.data[4].includes(0.77)")
+    page.wait_for_function("() => window.__lab.lastFrame.gains.kp_l === 0.77")
+    page.wait_for_function("() => window.__lab.charts.gains.data[4].includes(0.77)")
     session = httpx.get(f"{base}/api/sessions/{sid}").json()
     assert session["kb"]["sha256"]  # a draft is in force
     rows = httpx.get(f"{base}/api/sessions/{sid}/log.csv").text.strip().splitlines()
@@ -158,7 +158,7 @@ def test_an_invalid_value_shows_the_servers_message_at_its_field(
 def test_a_stale_save_shows_the_conflict_and_keeps_both(lab: tuple[Any, Any, str]) -> None:
     page, log, base = lab
     page.click("#kb-load")
-    page.wait_for_function("window.__lab.editor.etag !== null")
+    page.wait_for_function("() => window.__lab.editor.etag !== null")
     # Someone else saves a new version in between.
     current = httpx.get(f"{base}/api/kbs/default")
     theirs = current.json()
@@ -182,7 +182,7 @@ def test_a_stale_save_shows_the_conflict_and_keeps_both(lab: tuple[Any, Any, str
     assert stored["rules"][0][0]["linear"]["kd"] == 0.05
     assert js(page, "window.__lab.editor.draft.rules[0][0].linear.kd") == 0.06  # mine kept
     page.click("#conflict-copy")
-    page.wait_for_function("window.__lab.editor.kbId !== 'default'")
+    page.wait_for_function("() => window.__lab.editor.kbId !== 'default'")
     mine = httpx.get(f"{base}/api/kbs/{js(page, 'window.__lab.editor.kbId')}").json()
     assert mine["rules"][0][0]["linear"]["kd"] == 0.06
     assert log.errors == []
@@ -208,7 +208,9 @@ def _cli_args(body: dict[str, Any]) -> list[str]:
 def test_compare_shows_the_clis_three_rows(lab: tuple[Any, Any, str], tmp_path: Path) -> None:
     page, log, _base = lab
     page.click("#compare")
-    page.wait_for_function("document.querySelectorAll('#metrics tr[data-controller]').length === 3")
+    page.wait_for_function(
+        "() => document.querySelectorAll('#metrics tr[data-controller]').length === 3"
+    )
     body = js(page, "window.__lab.compare.request")
     shown = js(page, "window.__lab.compare.result.metrics")
     kb_file = tmp_path / "draft.json"
@@ -237,7 +239,7 @@ def test_versions_compare_and_restore(lab: tuple[Any, Any, str]) -> None:
     page.select_option("#kb-select", "default")
     page.click("#kb-load")
     page.wait_for_function(
-        "window.__lab.editor.kbId === 'default' && window.__lab.editor.version === 2"
+        "() => window.__lab.editor.kbId === 'default' && window.__lab.editor.version === 2"
     )
     page.click("#versions-panel summary")
     page.select_option("#version-select", "1")
@@ -247,7 +249,7 @@ def test_versions_compare_and_restore(lab: tuple[Any, Any, str]) -> None:
     assert "cell 3,3" in diff.inner_text() and "angular.kp" in diff.inner_text()
     v1 = httpx.get(f"{base}/api/kbs/default/versions/1").json()["document"]
     page.click("#version-restore")
-    page.wait_for_function("window.__lab.editor.version === 3")
+    page.wait_for_function("() => window.__lab.editor.version === 3")
     now = httpx.get(f"{base}/api/kbs/default").json()
     assert now["rules"] == v1["rules"]
     assert js(page, "window.__lab.editor.draft.rules") == v1["rules"]
@@ -265,7 +267,7 @@ def test_export_and_import_the_draft(lab: tuple[Any, Any, str], tmp_path: Path) 
     path = tmp_path / "imported.json"
     path.write_text(json.dumps(exported))
     page.set_input_files("#import", str(path))
-    page.wait_for_function("window.__lab.editor.draft.name === 'Imported'")
+    page.wait_for_function("() => window.__lab.editor.draft.name === 'Imported'")
     assert page.input_value('#grid input[data-path="rules[1][1].linear.kp"]') == "0.21"
     assert page.input_value("#kb-name") == "Imported"
     assert log.errors == []
@@ -278,10 +280,10 @@ def test_an_uploaded_csv_is_the_scenario_of_the_session_and_of_compare(
     path = tmp_path / "flight.csv"
     path.write_text("t,x,y\n0,1,0\n4,2,1\n8,2,3\n")
     page.set_input_files("#scenario-file", str(path))
-    page.wait_for_function("window.__lab.session.settings.scenario === 'flight.csv'")
+    page.wait_for_function("() => window.__lab.session.settings.scenario === 'flight.csv'")
     assert page.input_value("#scenario") == "csv"
     page.click("#compare")
-    page.wait_for_function("window.__lab.compare.result.scenario === 'flight.csv'")
+    page.wait_for_function("() => window.__lab.compare.result.scenario === 'flight.csv'")
     assert js(page, "window.__lab.compare.request.scenario_csv") == path.read_text()
     assert log.errors == []
 
@@ -290,12 +292,14 @@ def test_rows_and_columns_added_and_removed_apply_cleanly(lab: tuple[Any, Any, s
     page, log, base = lab
     page.select_option("#kb-select", "default")
     page.click("#kb-load")
-    page.wait_for_function("window.__lab.editor.kbId === 'default'")
+    page.wait_for_function("() => window.__lab.editor.kbId === 'default'")
     page.click("#add-row")
     page.click("#add-col")
     assert js(page, "document.querySelectorAll('#grid td').length") == 16
     page.click("#apply")
-    page.wait_for_function("document.getElementById('kb-status').textContent.startsWith('Applied')")
+    page.wait_for_function(
+        "() => document.getElementById('kb-status').textContent.startsWith('Applied')"
+    )
     sid = js(page, "window.__lab.session.id")
     first = httpx.get(f"{base}/api/sessions/{sid}").json()["kb"]["sha256"]
     assert first
@@ -304,6 +308,6 @@ def test_rows_and_columns_added_and_removed_apply_cleanly(lab: tuple[Any, Any, s
     assert js(page, "document.querySelectorAll('#grid td').length") == 9
     assert js(page, "window.__lab.editor.draft.distance_thresholds_m.length") == 2
     page.click("#apply")
-    page.wait_for_function(f"window.__lab.session.kb.sha256 !== '{first}'")
+    page.wait_for_function(f"() => window.__lab.session.kb.sha256 !== '{first}'")
     assert js(page, "document.getElementById('kb-status').textContent").startswith("Applied")
     assert log.errors == []
