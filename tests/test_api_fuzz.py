@@ -37,14 +37,15 @@ app = create_app(
 )
 # A request the schema allows may still be refused for reasons JSON Schema cannot state: the
 # knowledge base's cross-field rules (thresholds ascending, table shape = thresholds, smoothing
-# bands that fit), a stale If-Match (412) or one missing (428), an id that does not exist.
+# bands that fit), a stale If-Match (412) or one missing (428), an id that does not exist,
+# a second tuning job of one client while its first runs (429: one at a time, by design).
 # Those statuses count as an acceptable answer to schema-valid data; everything else
 # (400, 405, 413, 415, any 5xx) does not.
 config = SchemathesisConfig.from_dict(
     {
         "checks": {
             "positive_data_acceptance": {
-                "expected-statuses": ["2xx", "404", "409", "412", "422", "428"]
+                "expected-statuses": ["2xx", "404", "409", "412", "422", "428", "429"]
             }
         }
     }
