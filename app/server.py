@@ -14,6 +14,7 @@ from app.main import create_app
 from app.protocol import guarded_protocol
 from app.replicas import check_settings
 from app.settings import ENV_PREFIX, Settings
+from kb.problems import problems
 from kb.store import KnowledgeBaseStore, StoreError, normalize_db_url
 
 FILES_IN_RESERVE = 64
@@ -50,15 +51,14 @@ def serve(host: str | None = None, port: int | None = None, db_url: str | None =
     }
     try:
         settings = Settings(**overrides)  # type: ignore[arg-type]
-    except ValidationError as exc:
-        for err in exc.errors(include_url=False, include_input=False):
-            name = ENV_PREFIX + "_".join(str(p) for p in err["loc"]).upper()
-            print(f"expertpid: error: {name}: {err['msg']}", file=sys.stderr)
+    except ValidationError as exc:  # one message naming each setting, nothing started
+        lines = problems(exc, where=lambda loc: ENV_PREFIX + "_".join(map(str, loc)).upper())
+        print(f"expertpid: error: {'; '.join(lines)}", file=sys.stderr)
         return 2
-    problems = check_settings(settings)
-    for problem in problems:
+    replica_problems = check_settings(settings)
+    for problem in replica_problems:
         print(f"expertpid: error: {problem}", file=sys.stderr)
-    if problems:
+    if replica_problems:
         return 2
     try:
         normalize_db_url(settings.database_url())

@@ -1,14 +1,54 @@
-"""What every test's app shares.
+"""What every test shares: the hypothesis profiles, the slow marks of whole modules, and the
+Host names the in-process apps serve.
+
+The hypothesis profile is chosen by HYPOTHESIS_PROFILE (default "dev"). "ci" (what .ci/run
+selects) is derandomised: the examples are derived from each test's source, so two runs of
+the same commit try the same inputs and a failure in CI is the same failure on a laptop.
+"dev" draws new examples each run (more of the input space over time).
 
 Starlette's TestClient sends `Host: testserver`, which the Host check (app.middleware.HostCheck)
 refuses by default on a server bound to loopback: the apps the tests build in this process
 serve that name too. Servers started as processes (tests/library_support.ServerProcess) get
 no EXPERTPID_* variable from here and run with the real defaults; the tests of the Host rule
-itself pass `allowed_hosts` explicitly."""
+itself pass `allowed_hosts` explicitly. Likewise a TestClient keeps the client cookie, so
+each in-process app's test is one client making many sessions and runs: the per-client
+session and run quotas are set out of their way here (not the one tuning job, which
+tests/test_tune_api.py checks); tests/test_clients.py checks them against real servers."""
 
 from __future__ import annotations
 
 import os
 
+import pytest
+from hypothesis import HealthCheck, settings
+
 TEST_HOSTS = "testserver,localhost,127.0.0.1,[::1]"
 os.environ.setdefault("EXPERTPID_ALLOWED_HOSTS", TEST_HOSTS)
+for _name, _value in (
+    ("EXPERTPID_CLIENT_MAX_SESSIONS", "10000"),
+    ("EXPERTPID_CLIENT_CHECK_BURST", "1000000"),
+):
+    os.environ.setdefault(_name, _value)
+
+PROFILE_ENV = "HYPOTHESIS_PROFILE"
+
+settings.register_profile(
+    "ci",
+    derandomize=True,
+    deadline=None,  # a shared CI machine's pauses are not the code's
+    print_blob=True,
+    suppress_health_check=[HealthCheck.too_slow],
+)
+settings.register_profile("dev", deadline=None)
+settings.load_profile(os.environ.get(PROFILE_ENV, "dev"))
+
+SLOW_MODULES = ("test_docker", "test_api_fuzz")
+"""Modules slow as a whole (images, a schema fuzzer) that mark no test themselves: marked
+`slow` here, so that `make test-fast` (pytest -m "not slow") leaves them out. `make test`
+runs everything."""
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    for item in items:
+        if item.path.stem in SLOW_MODULES:
+            item.add_marker(pytest.mark.slow)
