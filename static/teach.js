@@ -184,14 +184,16 @@ class Instructor {
     return true;
   }
 
-  /** The session's 3D view, read-only: a layer over it takes every click and key, so that
-   * watching never starts, pauses or drags anything in the student's session. */
+  /** The session's 3D view, read-only: its watch URL, whose websocket the server lets carry
+   * nothing but the camera (app/live/viewer.py), so watching never starts, pauses or drags
+   * anything in the student's session; a layer over it also keeps the panel from looking
+   * clickable. */
   show(id) {
     this.unwatch();
     this.watching = id;
     const viewer = lab()?.features?.viewer;
     const frame = viewer
-      ? el("iframe", { id: "watch-frame", title: `3D view of session ${id} (read-only)`, src: `viser/${encodeURIComponent(id)}/`, tabindex: "-1" })
+      ? el("iframe", { id: "watch-frame", title: `3D view of session ${id} (read-only)`, src: `viser/${encodeURIComponent(id)}/watch/`, tabindex: "-1" })
       : el("p", { class: "teach-muted", text: "The 3D view is not installed on this server (viser); the table above is live." });
     this.watch.replaceChildren(el("strong", { text: `Watching ${id.slice(0, 8)} (read-only)` }),
       el("div", { class: "teach-watch-box" }, frame, el("div", { class: "teach-shield", "aria-hidden": "true" })));

@@ -104,7 +104,7 @@ def test_the_token_opens_the_instructors_panel(lab: tuple[Any, Any, str]) -> Non
     page.wait_for_selector("#watch:not([hidden])")
     if page.evaluate("window.__lab.features.viewer"):
         src = page.get_attribute("#watch-frame", "src")
-        assert src == f"viser/{sid}/"
+        assert src == f"viser/{sid}/watch/"  # the read-only URL (tests/test_watch.py)
         hit = page.evaluate(
             """(() => {
                 const box = document.querySelector('.teach-watch-box');

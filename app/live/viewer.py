@@ -6,6 +6,12 @@ trailing slash, so WS /viser/{session_id} is proxied to that session's own viser
 the client's `viser-v<version>` subprotocol passed through, frames copied both ways, and
 either side's close passed on to the other. One port is then enough behind a reverse proxy.
 The proxy drops a browser's requests for a viser share tunnel.
+
+GET /viser/{session_id}/watch/ is the same client, read-only (the instructor's watch): its
+websocket, WS /viser/{session_id}/watch, passes on only the viewer's own camera reports
+(viser counts a viewer from its first one); the GUI panel's clicks, drags of the UAV, file
+uploads and every other message are dropped here, in the proxy, so no page or script on
+that URL can start, pause, reset or steer the session.
 """
 
 from __future__ import annotations
@@ -67,7 +73,21 @@ def viewer_router(get_view: Callable[[str], SceneView | None]) -> APIRouter:
             _client_html(), media_type="text/html", headers={"Cache-Control": "no-cache"}
         )
 
+    router.add_api_route(
+        "/{session_id}/watch/",
+        viewer_page,
+        response_class=Response,
+        responses={200: {"content": {"text/html": {}}}, 404: {"description": "no such session"}},
+        summary="The 3D view of a session, read-only (the instructor's watch)",
+    )
+
     async def proxy(websocket: WebSocket, session_id: str) -> None:
+        await _proxy(websocket, session_id, read_only=False)
+
+    async def watch_proxy(websocket: WebSocket, session_id: str) -> None:
+        await _proxy(websocket, session_id, read_only=True)
+
+    async def _proxy(websocket: WebSocket, session_id: str, read_only: bool) -> None:
         view = get_view(session_id)
         if view is None:
             await websocket.close(code=_POLICY_VIOLATION, reason=f"no session {session_id!r}")
@@ -86,16 +106,22 @@ def viewer_router(get_view: Callable[[str], SceneView | None]) -> APIRouter:
             return
         async with upstream:
             await websocket.accept(subprotocol=upstream.subprotocol)
-            await _pump(websocket, upstream)
+            await _pump(websocket, upstream, _passes_read_only if read_only else _passes)
 
     # The client connects to the page's address less its trailing slash; accept both.
+    router.add_api_websocket_route("/{session_id}/watch", watch_proxy)
+    router.add_api_websocket_route("/{session_id}/watch/", watch_proxy)
     router.add_api_websocket_route("/{session_id}", proxy)
     router.add_api_websocket_route("/{session_id}/", proxy)
     return router
 
 
-async def _pump(downstream: WebSocket, upstream: ClientConnection) -> None:
-    """Copy frames both ways until one side closes, then close the other with its code."""
+async def _pump(
+    downstream: WebSocket, upstream: ClientConnection, passes: Callable[[bytes], bool]
+) -> None:
+    """Copy frames both ways until one side closes, then close the other with its code;
+    a browser's binary message goes on only when `passes(data)`, its text never on a
+    read-only view."""
 
     async def browser_to_viser() -> tuple[int, str]:
         while True:
@@ -103,9 +129,11 @@ async def _pump(downstream: WebSocket, upstream: ClientConnection) -> None:
             if message["type"] == "websocket.disconnect":
                 return int(message.get("code", _NORMAL_CLOSE)), ""
             data = message.get("bytes")
-            if data is not None and _is_share_request(data):
-                continue
-            await upstream.send(data if data is not None else message.get("text", ""))
+            if data is not None:
+                if passes(data):
+                    await upstream.send(data)
+            elif passes is _passes:
+                await upstream.send(message.get("text", ""))
 
     async def viser_to_browser() -> tuple[int, str]:
         try:
@@ -138,16 +166,27 @@ async def _pump(downstream: WebSocket, upstream: ClientConnection) -> None:
 
 
 _SHARE_MESSAGES = {"ShareUrlRequest", "ShareUrlDisconnect"}
+_READ_ONLY_MESSAGES = {"ViewerCameraMessage"}
+"""What a read-only viewer may send: where its own camera is, which changes nothing."""
 
 
-def _is_share_request(data: bytes) -> bool:
-    """Whether a browser's message asks viser to open (or close) a share tunnel, which would
-    publish this session through viser's share service: the proxy does not pass those on."""
+def _message_type(data: bytes) -> str | None:
     try:
         message = msgspec.msgpack.decode(data)
     except msgspec.DecodeError:
-        return False
-    return isinstance(message, dict) and message.get("type") in _SHARE_MESSAGES
+        return None
+    kind = message.get("type") if isinstance(message, dict) else None
+    return kind if isinstance(kind, str) else None
+
+
+def _passes(data: bytes) -> bool:
+    """Everything but a request for a share tunnel, which would publish this session through
+    viser's share service."""
+    return _message_type(data) not in _SHARE_MESSAGES
+
+
+def _passes_read_only(data: bytes) -> bool:
+    return _message_type(data) in _READ_ONLY_MESSAGES
 
 
 def _upstream_code(code: int) -> int:
