@@ -131,3 +131,37 @@ def test_the_smoke_script_is_valid_bash() -> None:
     script = ROOT / "scripts" / "docker-smoke"
     assert script.stat().st_mode & 0o111
     subprocess.run(["bash", "-n", str(script)], check=True)
+
+
+def test_the_replicas_profile_runs_three_replicas_behind_nginx_on_one_database() -> None:
+    """What app.replicas needs of the replicas (docs/teaching.md, "Several replicas"): each
+    its place in nginx's upstream, one client-id key, one database, nginx's address trusted
+    for X-Forwarded-For; nginx running the repository's template with the replicas in the
+    order of their index."""
+    compose = yaml.safe_load((ROOT / "compose.yaml").read_text())
+    services = compose["services"]
+    replicas = [services[f"app{i}"] for i in (1, 2, 3)]
+    nginx = services["nginx"]
+    assert all(s["profiles"] == ["replicas"] for s in [*replicas, nginx])
+    assert "profiles" not in services["app"]  # `docker compose up` is still one server
+    envs = [s["environment"] for s in replicas]
+    assert [e["EXPERTPID_REPLICA_INDEX"] for e in envs] == ["0", "1", "2"]
+    for key in ("EXPERTPID_DB_URL", "EXPERTPID_CLIENT_SECRET", "EXPERTPID_REPLICA_URLS"):
+        assert len({e[key] for e in envs}) == 1, key
+    assert "@db:5432/" in envs[0]["EXPERTPID_DB_URL"]
+    urls = envs[0]["EXPERTPID_REPLICA_URLS"].split(",")
+    servers = re.findall(r"server (\S+) ", nginx["environment"]["EXPERTPID_REPLICA_SERVERS"])
+    assert urls == [f"http://{s}" for s in servers] == [f"http://app{i}:8000" for i in (1, 2, 3)]
+    assert envs[0]["EXPERTPID_TRUSTED_PROXIES"] == nginx["networks"]["lab"]["ipv4_address"]
+    assert (
+        "./nginx/expertpid.conf.template:/etc/nginx/templates/expertpid.conf.template:ro"
+        in (nginx["volumes"])
+    )
+    assert set(nginx["depends_on"]) == {"app1", "app2", "app3"}
+    assert "FORWARDED_ALLOW_IPS" not in services["app"]["environment"]  # uvicorn's, ignored
+
+
+def test_the_replicas_smoke_script_is_valid_bash() -> None:
+    script = ROOT / "scripts" / "replicas-smoke"
+    assert script.stat().st_mode & 0o111
+    subprocess.run(["bash", "-n", str(script)], check=True)
