@@ -16,7 +16,8 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
-from starlette.routing import Match
+from starlette.routing import Match, Mount
+from starlette.staticfiles import StaticFiles
 
 from kb.document import KnowledgeBaseError, error_location
 from kb.store import (
@@ -116,8 +117,18 @@ METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS")
 
 def allowed_methods(request: Request) -> list[str]:
     """Every method some route serves at this path, probed through the routes' public
-    `matches` (routers included into the app are matched as a whole); HEAD wherever GET is
+    `matches` (routers included into the app are matched as a whole); GET and HEAD under a
+    mounted folder of static files (which answers 405 itself); HEAD wherever GET is
     (app.middleware.HeadAsGet answers it)."""
+    # Inside a mount root_path names the mount too; app_root_path is the proxy's prefix.
+    prefix = request.scope.get("app_root_path", request.scope.get("root_path", ""))
+    path = request.scope["path"]
+    if prefix and path.startswith(prefix):
+        path = path[len(prefix) :]
+    for route in request.app.router.routes:
+        static = isinstance(route, Mount) and isinstance(route.app, StaticFiles)
+        if static and path.startswith(route.path + "/"):
+            return ["GET", "HEAD"]
     scope = {
         "type": "http",
         "path": request.scope["path"],

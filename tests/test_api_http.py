@@ -33,6 +33,8 @@ ROUTES = [
     ("/api/kbs/default/versions/1/restore", {"POST"}),
     ("/api/kbs/default/infer", {"GET", "HEAD"}),
     ("/api/kbs/import", {"POST"}),
+    ("/static/app.js", {"GET", "HEAD"}),  # the page's files: StaticFiles answers 405 itself
+    ("/static/no-such-file.js", {"GET", "HEAD"}),
 ]
 
 
@@ -152,3 +154,33 @@ def test_a_document_is_validated_once_per_write_and_not_on_reads(
         r = client.request(method, path, content=content, headers=json_headers)
         assert r.status_code in (200, 201), (method, path, r.text)
         assert len(calls) == expected, (method, path, calls)
+
+
+def _refs(node: Any) -> Iterator[str]:
+    if isinstance(node, dict):
+        for key, value in node.items():
+            if key == "$ref" and isinstance(value, str):
+                yield value
+            else:
+                yield from _refs(value)
+    elif isinstance(node, list):
+        for value in node:
+            yield from _refs(value)
+
+
+def test_every_reference_of_the_openapi_schema_resolves(client: TestClient) -> None:
+    """Each `$ref` followed as a JSON pointer into the document (a missing component, such
+    as the session's KnowledgeBaseRef once was, breaks every client generator)."""
+    spec = client.get("/openapi.json").json()
+    refs = set(_refs(spec))
+    assert len(refs) > 20
+    for ref in sorted(refs):
+        assert ref.startswith("#/"), ref
+        node: Any = spec
+        for part in ref[2:].split("/"):
+            part = part.replace("~1", "/").replace("~0", "~")
+            assert isinstance(node, dict) and part in node, f"{ref}: no {part!r}"
+            node = node[part]
+    body = spec["paths"]["/api/sessions/{session_id}/kb"]["put"]["requestBody"]
+    ref_schema = body["content"]["application/json"]["schema"]["oneOf"][0]
+    assert set(ref_schema["properties"]) == {"kb_id", "version"}

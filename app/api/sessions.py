@@ -425,7 +425,8 @@ KB_BODY: dict[str, Any] = {
         "application/json": {
             "schema": {
                 "oneOf": [
-                    {"$ref": "#/components/schemas/KnowledgeBaseRef"},
+                    # inline: no route declares it as a model, so FastAPI lists no component
+                    KnowledgeBaseRef.model_json_schema(),
                     {"$ref": "#/components/schemas/KnowledgeBaseDocument"},
                 ]
             }
