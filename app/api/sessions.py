@@ -361,6 +361,7 @@ KB_BODY: dict[str, Any] = {
         "application/json": {
             "schema": {
                 "oneOf": [
+                    # inline: no route declares it as a model, so FastAPI lists no component
                     KnowledgeBaseRef.model_json_schema(),
                     {"$ref": "#/components/schemas/KnowledgeBaseDocument"},
                 ]
