@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import json
 import math
 from typing import Annotated, Any, Literal
 
@@ -25,7 +26,7 @@ from app.errors import BODY_RESPONSES, COMMON_RESPONSES, ApiError, Problem
 from app.tune.jobs import Busy, Job, TuneJobs
 from app.tune.objective import Weights
 from app.tune.search import TuneResult, TuneSpec, search_cases
-from kb.store import NotFound
+from kb.store import NotFound, PreconditionFailed, StoreUnavailable, VersionConflict
 from sim.scenarios import RunSpec
 from sim.target import BUILTIN
 
@@ -118,11 +119,25 @@ def _spec(body: TuneRequest, max_budget: int, max_steps: float) -> TuneSpec:
     return spec
 
 
-def _summary(result: TuneResult, doc: Any, stored: Any) -> dict[str, Any]:
+def _summary(
+    result: TuneResult, doc: Any, stored: Any, not_stored: str | None, job_id: str
+) -> dict[str, Any]:
+    """The job's result; `outcome` says in words whether the document was stored, and the
+    document stays downloadable (`GET /api/tune/{id}/document`) whatever happened."""
+
     def finite(v: float) -> float | None:
         return float(v) if math.isfinite(v) else None
 
+    if stored is not None:
+        outcome = f"done, stored as version {stored.version} of {stored.id!r}"
+    elif not_stored is not None:
+        outcome = f"done, not stored: {not_stored}"
+    else:
+        outcome = "done"
     return {
+        "outcome": outcome,
+        "not_stored": not_stored,
+        "document_url": f"/api/tune/{job_id}/document",
         "objective_before": finite(result.start_objective),
         "objective_after": finite(result.objective),
         "evaluations": result.evaluations,
@@ -163,9 +178,14 @@ async def start_tune(body: TuneRequest, request: Request, response: Response,
         label = f"library {body.kb} version {stored.version}"
         result = tune(spec, table, on_progress=on_progress, should_stop=job.cancel.is_set)
         doc = tuned_document(stored.document, result, label)
-        saved = None
+        saved, not_stored = None, None
         if body.store and not job.cancel.is_set():
-            saved = store.update(body.kb, lambda _c: doc, frozenset({stored.etag}), "replace")
+            try:
+                saved = store.update(body.kb, lambda _c: doc, frozenset({stored.etag}), "replace")
+            except (PreconditionFailed, VersionConflict, NotFound) as exc:
+                not_stored = f"conflict: {exc}"  # changed (or deleted) while the job ran
+            except StoreUnavailable as exc:
+                not_stored = f"the database did not answer: {exc}"
         if job.report_dir is not None and not job.cancel.is_set():
             from app.tune.report import write_report
 
@@ -174,7 +194,7 @@ async def start_tune(body: TuneRequest, request: Request, response: Response,
                 pid = dataclasses.replace(spec, controller="pid", mode="gains")
                 baseline = tune(pid, table, should_stop=job.cancel.is_set)
             write_report(job.report_dir, stored.document, result, baseline)
-        return result, _summary(result, doc, saved)
+        return result, _summary(result, doc, saved, not_stored, job.id)
 
     try:
         job = get_jobs(request).start(client_key(request), spec.budget, work, body.report)
@@ -220,6 +240,32 @@ async def delete_tune(job_id: str, request: Request) -> dict[str, Any]:
 )
 async def cancel_tune(job_id: str, request: Request) -> dict[str, Any]:
     return await delete_tune(job_id, request)
+
+
+@router.get(
+    "/{job_id}/document",
+    summary="the tuned knowledge-base document, as a file (stored or not)",
+    responses={
+        **JOB_NOT_FOUND,
+        409: {"model": Problem, "description": "No result yet"},
+        200: {"content": {"application/json": {}}},
+    },
+)
+async def get_document(job_id: str, request: Request) -> Response:
+    """The document the job tuned, as `GET /api/kbs/{id}/export` gives a stored one (and
+    `POST /api/kbs/import` or `expertpid run --kb` take it): also when storing it met a
+    conflict, or the job was cancelled (its best so far)."""
+    job = _job(request, job_id)
+    if job.result is None:
+        raise ApiError(
+            409, [f"document: the job is {job.state}; its document comes with its result"]
+        )
+    text = json.dumps(job.result["document"], ensure_ascii=False, indent=2)
+    return Response(
+        text,
+        media_type="application/json",
+        headers={"Content-Disposition": f'attachment; filename="tuned-{job_id}.json"'},
+    )
 
 
 @router.get(
