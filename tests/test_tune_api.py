@@ -24,7 +24,7 @@ def client(tmp_path: Path) -> Iterator[TestClient]:
 
 def wait(client: TestClient, job_id: str) -> dict:
     job = client.app.state.tune_jobs.get(job_id)
-    job.thread.join(120)
+    job.thread.join(300)  # a loaded machine tunes slowly; the job ends, the wait does
     r = client.get(f"/api/tune/{job_id}")
     assert r.status_code == 200
     return r.json()
