@@ -124,6 +124,9 @@ def build_parser() -> argparse.ArgumentParser:
     from app.tune.command import add_parser as add_tune_parser
 
     add_tune_parser(sub, add_run_options, whole)
+    from app.ros2.cli import add_parsers as add_ros2_parsers
+
+    add_ros2_parsers(sub, whole)
     # `--scenari rear` is an unknown flag, not `--scenario` (argparse's abbreviations, off).
     for each in _parsers(parser):
         each.allow_abbrev = False
@@ -152,7 +155,7 @@ def _inputs(args: argparse.Namespace, options: RunOptions) -> tuple[Any, Any]:
     except kb.KnowledgeBaseError as exc:
         raise CliError(str(exc)) from None
     try:
-        return doc.to_table(), file_target(options.scenario, options.seed)
+        return doc.to_table(), file_target(options.scenario, options.seed, args.topic)
     except ScenarioError as exc:
         raise CliError(str(exc)) from None
 
@@ -297,14 +300,18 @@ def _serve(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from app.ros2.cli import split_ros_args
+
     parser = build_parser()
-    args, unknown = parser.parse_known_args(
-        join_negative_lists(sys.argv[1:] if argv is None else argv)
-    )
+    argv, ros_args = split_ros_args(sys.argv[1:] if argv is None else argv)
+    args, unknown = parser.parse_known_args(join_negative_lists(argv))
     if unknown:  # told with the subcommand's usage, not the top level's
         sub = next(p for p in _parsers(parser) if p.prog == f"{parser.prog} {args.command}")
         sub.error(f"unrecognized arguments: {' '.join(unknown)}")
+    args.ros_args = ros_args
     try:
+        if ros_args and args.command != "ros2":
+            raise CliError("--ros-args: only `expertpid ros2` takes ROS arguments")
         return int(args.handler(args))
     except CliError as exc:
         print(f"expertpid: error: {exc}", file=sys.stderr)
