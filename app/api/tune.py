@@ -3,27 +3,30 @@
 pushes each change of it), `DELETE /api/tune/{id}` (or `POST
 .../cancel`) cancels it, keeping the best found so far, `GET /api/tune/{id}/report` is its
 report (Markdown; the plots under `.../report/{name}.png`). The search runs in a worker thread
-(app.tune.jobs); one job at a time per client address, EXPERTPID_TUNE_MAX_JOBS at once."""
+(app.tune.jobs); EXPERTPID_CLIENT_MAX_TUNE_JOBS at a time per client (app.clients),
+EXPERTPID_TUNE_MAX_JOBS at once."""
 
 from __future__ import annotations
 
 import asyncio
 import dataclasses
+import json
 import math
 from typing import Annotated, Any, Literal
 
 from anyio import to_thread
-from fastapi import APIRouter, Request, Response, WebSocket, WebSocketDisconnect
+from fastapi import APIRouter, Depends, Request, Response, WebSocket, WebSocketDisconnect
 from fastapi.responses import FileResponse, PlainTextResponse
 from pydantic import BaseModel, ConfigDict, Field
 
 from app.access import require_instructor
 from app.api.deps import Store, quote_etag
+from app.clients import Claim, client_key, tune_quota
 from app.errors import BODY_RESPONSES, COMMON_RESPONSES, ApiError, Problem
 from app.tune.jobs import Busy, Job, TuneJobs
 from app.tune.objective import Weights
 from app.tune.search import TuneResult, TuneSpec, search_cases
-from kb.store import NotFound
+from kb.store import NotFound, PreconditionFailed, StoreUnavailable, VersionConflict
 from sim.scenarios import RunSpec
 from sim.target import BUILTIN
 
@@ -34,8 +37,11 @@ JOB_NOT_FOUND: dict[int | str, dict[str, Any]] = {
 START_RESPONSES: dict[int | str, dict[str, Any]] = {
     **JOB_NOT_FOUND,
     **BODY_RESPONSES,
-    409: {"model": Problem, "description": "This client's previous job is still running"},
-    429: {"model": Problem, "description": "The server runs as many jobs as it may at once"},
+    429: {
+        "model": Problem,
+        "description": "This client (or its address) runs its share of jobs, or the server "
+        "as many as it may at once (Retry-After)",
+    },
 }
 
 Weight = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
@@ -113,11 +119,25 @@ def _spec(body: TuneRequest, max_budget: int, max_steps: float) -> TuneSpec:
     return spec
 
 
-def _summary(result: TuneResult, doc: Any, stored: Any) -> dict[str, Any]:
+def _summary(
+    result: TuneResult, doc: Any, stored: Any, not_stored: str | None, job_id: str
+) -> dict[str, Any]:
+    """The job's result; `outcome` says in words whether the document was stored, and the
+    document stays downloadable (`GET /api/tune/{id}/document`) whatever happened."""
+
     def finite(v: float) -> float | None:
         return float(v) if math.isfinite(v) else None
 
+    if stored is not None:
+        outcome = f"done, stored as version {stored.version} of {stored.id!r}"
+    elif not_stored is not None:
+        outcome = f"done, not stored: {not_stored}"
+    else:
+        outcome = "done"
     return {
+        "outcome": outcome,
+        "not_stored": not_stored,
+        "document_url": f"/api/tune/{job_id}/document",
         "objective_before": finite(result.start_objective),
         "objective_after": finite(result.objective),
         "evaluations": result.evaluations,
@@ -138,7 +158,8 @@ def _summary(result: TuneResult, doc: Any, stored: Any) -> dict[str, Any]:
 
 @router.post("", status_code=202, summary="start a tuning job", responses=START_RESPONSES)
 async def start_tune(body: TuneRequest, request: Request, response: Response,
-                     store: Store) -> dict[str, Any]:  # fmt: skip
+                     store: Store,
+                     claim: Annotated[Claim, Depends(tune_quota)]) -> dict[str, Any]:  # fmt: skip
     settings = request.app.state.settings
     if body.store:  # a write to the shared library: the instructor's, when a token is set
         require_instructor(request)
@@ -157,9 +178,14 @@ async def start_tune(body: TuneRequest, request: Request, response: Response,
         label = f"library {body.kb} version {stored.version}"
         result = tune(spec, table, on_progress=on_progress, should_stop=job.cancel.is_set)
         doc = tuned_document(stored.document, result, label)
-        saved = None
+        saved, not_stored = None, None
         if body.store and not job.cancel.is_set():
-            saved = store.update(body.kb, lambda _c: doc, frozenset({stored.etag}), "replace")
+            try:
+                saved = store.update(body.kb, lambda _c: doc, frozenset({stored.etag}), "replace")
+            except (PreconditionFailed, VersionConflict, NotFound) as exc:
+                not_stored = f"conflict: {exc}"  # changed (or deleted) while the job ran
+            except StoreUnavailable as exc:
+                not_stored = f"the database did not answer: {exc}"
         if job.report_dir is not None and not job.cancel.is_set():
             from app.tune.report import write_report
 
@@ -168,15 +194,15 @@ async def start_tune(body: TuneRequest, request: Request, response: Response,
                 pid = dataclasses.replace(spec, controller="pid", mode="gains")
                 baseline = tune(pid, table, should_stop=job.cancel.is_set)
             write_report(job.report_dir, stored.document, result, baseline)
-        return result, _summary(result, doc, saved)
+        return result, _summary(result, doc, saved, not_stored, job.id)
 
-    client = request.client.host if request.client else "unknown"
     try:
-        job = get_jobs(request).start(client, spec.budget, work, body.report)
+        job = get_jobs(request).start(client_key(request), spec.budget, work, body.report)
     except Busy as exc:
         status = 409 if exc.per_client else 429
         raise ApiError(status, [f"(request): {exc.reason}"], headers={"Retry-After": "5"}) from None
-    response.headers["Location"] = f"/api/tune/{job.id}"
+    claim.hold(job.id)
+    response.headers["Location"] = f"{request.scope.get('root_path', '')}/api/tune/{job.id}"
     return job.snapshot()
 
 
@@ -214,6 +240,32 @@ async def delete_tune(job_id: str, request: Request) -> dict[str, Any]:
 )
 async def cancel_tune(job_id: str, request: Request) -> dict[str, Any]:
     return await delete_tune(job_id, request)
+
+
+@router.get(
+    "/{job_id}/document",
+    summary="the tuned knowledge-base document, as a file (stored or not)",
+    responses={
+        **JOB_NOT_FOUND,
+        409: {"model": Problem, "description": "No result yet"},
+        200: {"content": {"application/json": {}}},
+    },
+)
+async def get_document(job_id: str, request: Request) -> Response:
+    """The document the job tuned, as `GET /api/kbs/{id}/export` gives a stored one (and
+    `POST /api/kbs/import` or `expertpid run --kb` take it): also when storing it met a
+    conflict, or the job was cancelled (its best so far)."""
+    job = _job(request, job_id)
+    if job.result is None:
+        raise ApiError(
+            409, [f"document: the job is {job.state}; its document comes with its result"]
+        )
+    text = json.dumps(job.result["document"], ensure_ascii=False, indent=2)
+    return Response(
+        text,
+        media_type="application/json",
+        headers={"Content-Disposition": f'attachment; filename="tuned-{job_id}.json"'},
+    )
 
 
 @router.get(
