@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 import sys
 from typing import Any
 
@@ -12,6 +13,7 @@ from sqlalchemy.exc import SQLAlchemyError
 
 from app.main import create_app
 from app.protocol import guarded_protocol
+from app.replicas import check_settings
 from app.settings import ENV_PREFIX, Settings
 from kb.problems import problems
 from kb.store import KnowledgeBaseStore, StoreError, normalize_db_url
@@ -63,6 +65,9 @@ def uvicorn_config(app: Any, settings: Settings, **overrides: Any) -> uvicorn.Co
         "port": settings.port,
         "log_level": settings.log_level.lower(),
         "root_path": settings.root_path,
+        # One rule for X-Forwarded-For: the app's (EXPERTPID_TRUSTED_PROXIES, applied by
+        # app.middleware.TrustedProxies); uvicorn's own would trust 127.0.0.1 by default.
+        "proxy_headers": False,
         "http": guarded_protocol(
             settings.header_timeout_s, settings.body_timeout_s, http, ws,
             settings.websockets_per_client,
@@ -89,6 +94,11 @@ def serve(host: str | None = None, port: int | None = None, db_url: str | None =
         lines = problems(exc, where=lambda loc: ENV_PREFIX + "_".join(map(str, loc)).upper())
         print(f"expertpid: error: {'; '.join(lines)}", file=sys.stderr)
         return 2
+    replica_problems = check_settings(settings)
+    for problem in replica_problems:
+        print(f"expertpid: error: {problem}", file=sys.stderr)
+    if replica_problems:
+        return 2
     try:
         normalize_db_url(settings.database_url())
     except StoreError as exc:
@@ -114,6 +124,12 @@ def serve(host: str | None = None, port: int | None = None, db_url: str | None =
             f"expertpid: error: {settings.database_url()}: cannot use it: {first}", file=sys.stderr
         )
         return 2
+    if os.environ.get("FORWARDED_ALLOW_IPS"):
+        print(
+            "expertpid: FORWARDED_ALLOW_IPS is ignored: name the proxies whose "
+            "X-Forwarded-For is believed in EXPERTPID_TRUSTED_PROXIES",
+            file=sys.stderr,
+        )
     app = create_app(settings)
     server = uvicorn.Server(uvicorn_config(app, settings))
     try:

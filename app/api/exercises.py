@@ -6,7 +6,7 @@ from __future__ import annotations
 from typing import Annotated, Any
 
 from anyio import CapacityLimiter, to_thread
-from fastapi import APIRouter, Path, Request
+from fastapi import APIRouter, Path, Request, Response
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from app.access import INSTRUCTOR_RESPONSES, InstructorOnly
@@ -15,6 +15,7 @@ from app.errors import BODY_RESPONSES, COMMON_RESPONSES, ApiError, Problem
 from app.exercises import Exercise, ResultsBook, check, forbidden_changes
 from app.live.sessions import SessionManager, UnknownSession
 from app.ratelimit import CHECK_RATE, RATE_RESPONSES
+from app.replicas import peer_items
 from kb.compiled import KnowledgeBase, compile_document
 
 router = APIRouter(prefix="/api/exercises", tags=["exercises"], responses=COMMON_RESPONSES)
@@ -85,8 +86,10 @@ async def list_exercises(request: Request) -> dict[str, list[dict[str, Any]]]:
     dependencies=[InstructorOnly],
     responses=INSTRUCTOR_RESPONSES,
 )
-async def list_results(request: Request) -> dict[str, list[dict[str, Any]]]:
-    return {"items": results_of(request).all()}
+async def list_results(request: Request, response: Response) -> dict[str, list[dict[str, Any]]]:
+    """With several replicas, the results kept on every replica (app.replicas)."""
+    peers = await peer_items(request, response, "/api/exercises/results")
+    return {"items": results_of(request).all() + peers}
 
 
 @router.get("/{exercise_id}", summary="One exercise", responses=NOT_FOUND)

@@ -83,6 +83,7 @@ class Registry:
         clock: Callable[[], float] = time.monotonic,
         on_settings: Callable[[SessionRecord, LiveSettings, LiveSettings], None] | None = None,
         on_removed: Callable[[SessionRecord], None] | None = None,
+        new_id: Callable[[], str] = lambda: secrets.token_urlsafe(12),
     ) -> None:
         self.dt_s = dt_s
         self.queue = queue
@@ -91,6 +92,7 @@ class Registry:
         self.clock = clock
         self.on_settings = on_settings
         self.on_removed = on_removed
+        self.new_id = new_id
         self.records: dict[str, SessionRecord] = {}
         self._lock = threading.Lock()  # around the dict, a record's settings, and the queue
 
@@ -128,7 +130,7 @@ class Registry:
         with self._lock:
             if len(self.records) >= self.max_sessions:
                 raise SessionLimit(self._retry_after(), self.max_sessions)
-            sid = secrets.token_urlsafe(12)
+            sid = self.new_id()
             rec = SessionRecord(sid, settings, last_seen=self.clock())
             self.queue.put(Add(sid, case, settings.real_time_factor, future=future))
             self.records[sid] = rec

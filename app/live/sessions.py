@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import secrets
 import threading
 import time
 from collections.abc import Callable
@@ -89,6 +90,7 @@ class SessionManager:
         make_view: Callable[[str, Callable[[str, dict[str, Any]], None]], Any] | None = None,
         max_upload_bytes: int = 1_048_576,
         clock: Callable[[], float] = time.monotonic,
+        new_id: Callable[[], str] = lambda: secrets.token_urlsafe(12),
     ) -> None:
         self.dt_s = dt_s
         self.max_sessions = max_sessions
@@ -98,6 +100,7 @@ class SessionManager:
         self.registry = Registry(
             dt_s, self.queue, max_sessions=max_sessions, idle_s=idle_s, clock=clock,
             on_settings=Views.settings_changed, on_removed=self._removed,
+            new_id=new_id,  # app.replicas.make_id: ids that nginx routes to this replica
         )  # fmt: skip
         self.publisher = Publisher(
             dt_s, telemetry_hz, watchers=self._watchers, view=self._view,

@@ -52,10 +52,10 @@ _POLICY_VIOLATION = 1008
 _TOO_BIG = 1009
 _TRY_AGAIN_LATER = 1013
 
-READ_ONLY_MESSAGES = frozenset(
-    {"ViewerCameraMessage", "GetRenderResponseMessage", "LocalStorageGetItemResponseMessage"}
-)
-"""What a read-only (watch) connection may send: its camera, answers to viser's requests."""
+READ_ONLY_MESSAGES = frozenset({"ViewerCameraMessage"})
+"""What a read-only (watch) connection may send: where its own camera is, which changes
+nothing (viser counts a viewer from its first one); clicks, drags, uploads and every other
+message are dropped in the proxy."""
 _SHARE_MESSAGES = {"ShareUrlRequest", "ShareUrlDisconnect"}
 
 
