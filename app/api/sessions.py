@@ -104,18 +104,26 @@ class SessionRead(BaseModel):
 
 
 class LiveStats(BaseModel):
-    period_s: float
-    sessions: int
-    running: int
-    ticks: int
-    late: int
-    missed: int
-    errors: int
-    window_ticks: int
-    lateness_ms: dict[str, float]
-    duration_ms: dict[str, float]
-    telemetry: dict[str, int]
-    session_errors: int
+    """Now, over the window, and since the server started: each name says which."""
+
+    period_s: float = Field(description="the control period [s]")
+    sessions: int = Field(description="live sessions now")
+    running: int = Field(description="of them running now")
+    window_s: float | None = Field(description="the window asked for (null: every kept tick)")
+    window_ticks: int = Field(description="ticks in the window")
+    window_late: int = Field(description="of them started more than a quarter period late")
+    window_missed: int = Field(description="deadlines skipped in the window")
+    lateness_ms: dict[str, float] = Field(description="over the window: p50, p99, max")
+    duration_ms: dict[str, float] = Field(description="over the window: p50, p99, max")
+    ticks: int = Field(description="since the server started")
+    late: int = Field(description="late ticks since the server started")
+    missed: int = Field(description="deadlines skipped since the server started")
+    errors: int = Field(description="ticks that raised, since the server started")
+    telemetry: dict[str, int] = Field(
+        description="clients: connected now; messages_sent, frames_dropped, clients_dropped: "
+        "since the server started"
+    )
+    session_errors: int = Field(description="sessions stopped by an error, since the start")
 
 
 def get_manager(request: Request) -> SessionManager:
@@ -591,6 +599,7 @@ async def live_stats(
     return LiveStats(
         period_s=st.period_s, sessions=sessions, running=running, ticks=st.ticks,
         late=st.late, missed=st.missed, errors=st.errors, window_ticks=st.window_ticks,
+        window_s=window_s, window_late=st.window_late, window_missed=st.window_missed,
         lateness_ms=st.lateness_ms, duration_ms=st.duration_ms,
         telemetry=request.app.state.hub.stats(), session_errors=m.session_errors,
     )  # fmt: skip

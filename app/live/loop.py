@@ -26,8 +26,9 @@ HISTORY_TICKS = 1 << 15
 
 @dataclass(frozen=True)
 class TickStats:
-    """The loop's figures over a window: lateness (tick start minus its deadline) and
-    duration of the ticks, in milliseconds; counts since the loop started."""
+    """The loop's figures: over the window, the ticks, how many were late or skipped deadlines,
+    their lateness (tick start minus its deadline) and duration in milliseconds; and the same
+    counts since the loop started (`ticks`, `late`, `missed`, `errors`)."""
 
     period_s: float
     ticks: int
@@ -35,6 +36,8 @@ class TickStats:
     missed: int  # deadlines skipped because a tick ended after the next one
     errors: int  # ticks whose callback raised
     window_ticks: int
+    window_late: int  # late ticks among the window's
+    window_missed: int  # deadlines the window's ticks skipped
     lateness_ms: dict[str, float]
     duration_ms: dict[str, float]
 
@@ -74,6 +77,7 @@ class TickLoop:
         self._at = np.zeros(HISTORY_TICKS)  # clock time of each tick's deadline [s]
         self._lateness = np.zeros(HISTORY_TICKS)
         self._duration = np.zeros(HISTORY_TICKS)
+        self._skipped = np.zeros(HISTORY_TICKS, dtype=np.int64)  # deadlines each tick skipped
 
     # --- running ----------------------------------------------------------------------
 
@@ -116,6 +120,7 @@ class TickLoop:
             self._at[i] = deadline
             self._lateness[i] = lateness = max(0.0, now - deadline)
             self._duration[i] = end - now
+            self._skipped[i] = 0
             if lateness > 0.25 * period:
                 self.late += 1
             self.ticks += 1
@@ -125,6 +130,7 @@ class TickLoop:
             if end > due:  # deadline k passed during this tick: skip to the next future one
                 skip = math.floor((end - start) / period) + 1 - k
                 self.missed += skip
+                self._skipped[i] = skip
                 k += skip
 
     # --- figures ------------------------------------------------------------------------
@@ -133,9 +139,10 @@ class TickLoop:
         """Figures of the ticks of the last window_s seconds (all kept ticks if None)."""
         n = min(self.ticks, HISTORY_TICKS)
         at, late, dur = self._at[:n].copy(), self._lateness[:n].copy(), self._duration[:n].copy()
+        skipped = self._skipped[:n].copy()
         if window_s is not None and n:
             keep = at >= at.max() - window_s
-            late, dur = late[keep], dur[keep]
+            late, dur, skipped = late[keep], dur[keep], skipped[keep]
         return TickStats(
             period_s=self.period_s,
             ticks=self.ticks,
@@ -143,6 +150,8 @@ class TickLoop:
             missed=self.missed,
             errors=self.errors,
             window_ticks=len(late),
+            window_late=int(np.count_nonzero(late > 0.25 * self.period_s)),
+            window_missed=int(skipped.sum()),
             lateness_ms=_percentiles(late),
             duration_ms=_percentiles(dur),
         )
