@@ -1,4 +1,5 @@
-"""The `expertpid` command line: run, compare, bench, tune (the simulation) and serve (the web app).
+"""The `expertpid` command line: run, compare, bench, tune, scenarios (the simulation) and serve
+(the web app).
 
 Every user error (a bad argument, a bad scenario or knowledge-base file) ends with one message
 on stderr and exit status 2, never a traceback.
@@ -251,9 +252,11 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--json", action="store_true")
     bench.set_defaults(handler=_bench)
 
+    from app.scenario_list import add_parser as add_scenarios_parser
     from app.tune.command import add_parser as add_tune_parser
 
     add_tune_parser(sub, _add_run_options, _whole)
+    add_scenarios_parser(sub)
     return parser
 
 

@@ -32,7 +32,7 @@ from sim.engine import Batch
 from sim.expert import GAIN_NAMES
 from sim.metrics import Metrics
 from sim.scenarios import build_case
-from sim.target import BUILTIN
+from sim.target import BUILTIN, is_named
 
 log = logging.getLogger("uvicorn.error")
 
@@ -67,7 +67,7 @@ class CaseSpec(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     name: str | None = Field(None, description="how goals refer to it (default: the scenario)")
-    scenario: str = Field(description=f"one of {', '.join(BUILTIN)}")
+    scenario: str = Field(description=f"one of {', '.join(BUILTIN)}, or family:NAME")
     seeds: list[int] = Field([0], min_length=1, max_length=50)
     options: dict[str, Any] = Field(
         default_factory=dict, description="run options (RunOptions), e.g. controller, duration_s"
@@ -75,8 +75,10 @@ class CaseSpec(BaseModel):
 
     @model_validator(mode="after")
     def _runnable(self) -> CaseSpec:
-        if self.scenario not in BUILTIN:
-            raise ValueError(f"scenario: {self.scenario!r} is not one of {', '.join(BUILTIN)}")
+        if not is_named(self.scenario):
+            raise ValueError(
+                f"scenario: {self.scenario!r} is not one of {', '.join(BUILTIN)} or family:NAME"
+            )
         if {"scenario", "seed"} & set(self.options):
             raise ValueError("options: scenario and seed are set by scenario and seeds")
         for seed in self.seeds:

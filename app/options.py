@@ -70,9 +70,10 @@ class RunOptions(BaseModel):
 
     scenario: str = _opt(
         _SPEC.scenario,
-        "rear, random, line, circle, lateral, or a CSV trajectory with the header t,x,y[,z] "
-        "in seconds and metres",
-        metavar="NAME|FILE.csv",
+        "rear, random, line, circle, lateral, family:NAME (a generated flight, picked by the "
+        "seed; `expertpid scenarios` lists them), or a CSV trajectory with the header "
+        "t,x,y[,z] in seconds and metres",
+        metavar="NAME|family:NAME|FILE.csv",
         min_length=1,
         max_length=4096,
     )

@@ -210,7 +210,14 @@ def random_motion(
     random frequencies (0.1-0.6 rad/s) and phases, scaled so that the UAV stays within
     +-arena_half_m of its start, lead_m ahead of the UGV, and its ground speed stays below
     speed_max_m_s."""
-    rng = np.random.default_rng(seed)
+    params = sines_params(np.random.default_rng(seed), arena_half_m, speed_max_m_s, lead_m)
+    return TargetSpec(f"random:{seed}", TGT_SINES, params)
+
+
+def sines_params(
+    rng: np.random.Generator, arena_half_m: float, speed_max_m_s: float, lead_m: float
+) -> tuple[float, ...]:
+    """TGT_SINES parameters of random_motion, drawn from rng."""
     params: list[float] = [lead_m, 0.0]  # centres, shifted below so that it starts at the lead
     for axis in range(2):
         amp = rng.uniform(0.5, 1.0, 2)
@@ -222,7 +229,7 @@ def random_motion(
         for k in range(2):
             params += [float(amp[k] * f), float(omega[k]), float(phase[k])]
             params[axis] -= float(amp[k] * f * math.sin(phase[k]))
-    return TargetSpec(f"random:{seed}", TGT_SINES, tuple(params))
+    return tuple(params)
 
 
 def hold(x_m: float, y_m: float, name: str = "held") -> TargetSpec:
@@ -337,13 +344,32 @@ BUILTIN = {
 }
 """Built-in scenarios by name; each takes the run's seed (only `random` uses it)."""
 
+FAMILY_PREFIX = "family:"
+"""`family:NAME` names a generated flight of family NAME (sim.families), one per seed."""
+
+
+def is_named(name: str) -> bool:
+    """Whether `name` is a scenario resolve() builds itself (a built-in or `family:NAME`),
+    rather than a file."""
+    if name in BUILTIN:
+        return True
+    from sim.families import FAMILIES  # sim.families builds on this module
+
+    return name.startswith(FAMILY_PREFIX) and name[len(FAMILY_PREFIX) :] in FAMILIES
+
 
 def resolve(name_or_path: str, seed: int = 0) -> TargetSpec:
-    """A built-in scenario by name, or a recorded trajectory from a CSV file."""
+    """A built-in scenario by name, a generated flight (`family:NAME`, seeded), or a recorded
+    trajectory from a CSV file."""
     if name_or_path in BUILTIN:
         return BUILTIN[name_or_path](seed)
+    if name_or_path.startswith(FAMILY_PREFIX):
+        from sim.families import flight
+
+        return flight(name_or_path, seed).target
     if name_or_path.lower().endswith(".csv") or Path(name_or_path).exists():
         return load_trajectory_csv(name_or_path)
     raise ScenarioError(
-        f"unknown scenario {name_or_path!r}: use one of {', '.join(BUILTIN)} or a CSV file"
+        f"unknown scenario {name_or_path!r}: use one of {', '.join(BUILTIN)}, "
+        "family:NAME (`expertpid scenarios` lists them) or a CSV file"
     )

@@ -28,7 +28,7 @@ from app.ratelimit import CHECK_RATE
 from kb.document import KnowledgeBaseDocument, KnowledgeBaseError, default_document
 from sim import layout as L
 from sim.controllers import CONTROLLER_NAMES
-from sim.target import BUILTIN, ScenarioError, parse_trajectory_csv, resolve
+from sim.target import BUILTIN, ScenarioError, is_named, parse_trajectory_csv, resolve
 
 router = APIRouter(prefix="/api", tags=["compare"], responses={**COMMON_RESPONSES,
                                                                  **BODY_RESPONSES})  # fmt: skip
@@ -134,13 +134,14 @@ def _inputs(
         if isinstance(csv_text, str):
             name = options.scenario if options.scenario.endswith(".csv") else "upload.csv"
             target = parse_trajectory_csv(csv_text.replace("\r\n", "\n"), name)
-        elif options.scenario in BUILTIN:
+        elif is_named(options.scenario):
             target = resolve(options.scenario, options.seed)
         else:
             raise ApiError(
                 422,
                 [f"scenario: {options.scenario!r} is not a built-in scenario "
-                 f"({', '.join(BUILTIN)}); send a recording's text as scenario_csv"],
+                 f"({', '.join(BUILTIN)}) or family:NAME; send a recording's text as "
+                 "scenario_csv"],
             )  # fmt: skip
     except ScenarioError as exc:
         raise ApiError(422, [f"scenario_csv: {exc}"]) from None

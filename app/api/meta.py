@@ -13,7 +13,8 @@ from app.options import RunOptions
 from app.version import PROJECT_VERSION
 from sim.controllers import CONTROLLER_NAMES
 from sim.expert import GAIN_NAMES
-from sim.target import BUILTIN
+from sim.families import FAMILIES
+from sim.target import BUILTIN, FAMILY_PREFIX
 
 router = APIRouter(prefix="/api", tags=["meta"])
 
@@ -40,6 +41,7 @@ def meta_document() -> dict[str, Any]:
         "gain_names": list(GAIN_NAMES),
         "controllers": list(CONTROLLER_NAMES),
         "scenarios": list(BUILTIN),
+        "families": [FAMILY_PREFIX + name for name in FAMILIES],
         "metrics": [row.to_dict() for row in METRIC_ROWS],
         "options": _options(),
     }

@@ -38,6 +38,7 @@ from sim.target import (
     ScenarioError,
     TargetSpec,
     hold,
+    is_named,
     parse_trajectory_csv,
     resolve,
 )
@@ -269,11 +270,12 @@ class SessionManager:
     def _target(self, opts: RunOptions, uploaded: TargetSpec | None) -> TargetSpec:
         if uploaded is not None and opts.scenario == uploaded.name:
             return uploaded
-        if opts.scenario in BUILTIN:
+        if is_named(opts.scenario):
             return resolve(opts.scenario, opts.seed)
         raise BadSetting(
             [
-                f"scenario: {opts.scenario!r} is not one of {', '.join(BUILTIN)}; a CSV "
+                f"scenario: {opts.scenario!r} is not one of {', '.join(BUILTIN)} or "
+                "family:NAME; a CSV "
                 "trajectory is uploaded with PUT /api/sessions/{id}/scenario"
             ]
         )
