@@ -633,10 +633,12 @@ class GainEvaluator:
         gains: np.ndarray,
         distance_thresholds_m: np.ndarray | None = None,
         angle_thresholds_rad: np.ndarray | None = None,
+        pairs: np.ndarray | None = None,
     ) -> np.ndarray:
         """gains [K, rows, cols, 6] (ordered as GAIN_NAMES); thresholds [K, rows - 1] /
-        [K, cols - 1] or None. Returns metrics [K, n_cases, len(METRIC_COLUMNS)] (None as
-        NaN)."""
+        [K, cols - 1] or None; pairs: bool [K, n_cases], the (candidate, case) pairs to run
+        (None: all). Returns metrics [K, n_cases, len(METRIC_COLUMNS)] (None, and the pairs
+        not run, as NaN). A pair's metrics do not depend on which other pairs run."""
         gains = np.ascontiguousarray(gains, dtype=np.float64)
         rows, cols = self.shape
         if gains.ndim != 4 or gains.shape[1:] != (rows, cols, 6):
@@ -673,18 +675,33 @@ class GainEvaluator:
         state = np.tile(template.state, (k, 1))
         clock = np.zeros(k * n, dtype=np.int64)
         end = np.tile(template.end, k)
+        rows_run = None
+        if pairs is not None:
+            mask = np.asarray(pairs, dtype=np.bool_)
+            if mask.shape != (k, n):
+                raise ValueError(f"pairs must have shape [{k}, {n}] (candidates, cases)")
+            rows_run = np.flatnonzero(mask.reshape(-1))
+            if len(rows_run) == 0:
+                return np.full((k, n, len(METRIC_COLUMNS)), np.nan)
+            fp, ip, state = fp[rows_run], ip[rows_run], state[rows_run]
+            clock, end = clock[rows_run], end[rows_run]
         world = World(state, fp, ip, clock, dthr, dabove, np.full(k, nd, np.int64), athr,
                       aabove, np.full(k, na, np.int64), gains, template.tbl_t, template.tbl_x,
                       template.tbl_y)  # fmt: skip
-        rec = np.empty((k * n, 0, L.N_REC))
+        rec = np.empty((len(state), 0, L.N_REC))
         while True:
             left = end - clock
             if int(left.max()) <= 0:
                 break
             todo = np.minimum(left, self.chunk_steps)
-            kernel = _pick_kernel(self.parallel, k * n, int(todo.max()))
+            kernel = _pick_kernel(self.parallel, len(state), int(todo.max()))
             kernel(template.dt_s, todo, rec, *world)
-        return finalize_array(state, template.dt_s).reshape(k, n, len(METRIC_COLUMNS))
+        metrics = finalize_array(state, template.dt_s)
+        if rows_run is not None:
+            out = np.full((k * n, len(METRIC_COLUMNS)), np.nan)
+            out[rows_run] = metrics
+            metrics = out
+        return metrics.reshape(k, n, len(METRIC_COLUMNS))
 
 
 def evaluate_gains(
@@ -694,10 +711,11 @@ def evaluate_gains(
     angle_thresholds_rad: np.ndarray | None = None,
     parallel: bool | None = None,
     chunk_steps: int = 1000,
+    pairs: np.ndarray | None = None,
 ) -> np.ndarray:
     """K rule tables of one shape over a set of cases, in one kernel call per chunk of steps:
     `GainEvaluator(cases)(gains, ...)` (see there). Returns metrics
     [K, len(cases), len(METRIC_COLUMNS)] (None as NaN)."""
     return GainEvaluator(cases, parallel, chunk_steps)(
-        gains, distance_thresholds_m, angle_thresholds_rad
+        gains, distance_thresholds_m, angle_thresholds_rad, pairs
     )

@@ -49,7 +49,11 @@ class DaskEvaluator:
         self.cases = client.scatter([list(cases)], broadcast=True)[0]
 
     def __call__(
-        self, gains: np.ndarray, dthr: np.ndarray | None, athr: np.ndarray | None
+        self,
+        gains: np.ndarray,
+        dthr: np.ndarray | None,
+        athr: np.ndarray | None,
+        pairs: np.ndarray | None = None,
     ) -> np.ndarray:
         shares = [s for s in np.array_split(np.arange(len(gains)), len(self.workers)) if len(s)]
         futures = [
@@ -59,6 +63,7 @@ class DaskEvaluator:
                 gains[idx],
                 None if dthr is None else dthr[idx],
                 None if athr is None else athr[idx],
+                pairs=None if pairs is None else pairs[idx],
                 workers=[w],
                 allow_other_workers=True,
                 pure=False,
