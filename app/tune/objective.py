@@ -22,7 +22,21 @@ import numpy as np
 
 from sim.metrics import METRIC_COLUMNS
 
-__all__ = ["TERMS", "Weights", "case_terms", "mean_terms", "parse_weights", "score"]
+__all__ = [
+    "MEAN",
+    "TERMS",
+    "Aggregate",
+    "Harm",
+    "Weights",
+    "case_scores",
+    "case_terms",
+    "mean_terms",
+    "parse_harm",
+    "parse_tail",
+    "parse_weights",
+    "roughness",
+    "score",
+]
 
 _COL = {name: i for i, name in enumerate(METRIC_COLUMNS)}
 
@@ -63,7 +77,11 @@ class Weights:
                 raise ValueError(f"{name}: weight must be a number (got {w!r})")
             if not math.isfinite(w) or w < 0.0:
                 raise ValueError(f"{name}: weight must be a finite number >= 0 (got {w!r})")
-        if sum(asdict(self).values()) <= 0.0:
+        total = sum(asdict(self).values())
+        if not math.isfinite(total):
+            raise ValueError(f"the weights' sum must be finite (got {total!r}): use smaller "
+                             "weights; only their ratios count")  # fmt: skip
+        if total <= 0.0:
             raise ValueError("at least one weight must be > 0")
 
     def array(self) -> np.ndarray:
@@ -113,12 +131,165 @@ def mean_terms(terms: np.ndarray) -> np.ndarray:
     return np.asarray(np.asarray(terms).mean(axis=-2))
 
 
-def score(terms: np.ndarray, reference: np.ndarray, weights: Weights) -> np.ndarray:
-    """The objective of each candidate: terms [K, n_cases, len(TERMS)] (`case_terms`),
-    reference [n_cases, len(TERMS)] (the starting knowledge base's)."""
+def case_scores(terms: np.ndarray, reference: np.ndarray, weights: Weights) -> np.ndarray:
+    """Each candidate's score on each case: sum_i w_i term_i / max(reference_i, floor_i),
+    divided by sum_i w_i; terms [K, n_cases, len(TERMS)], reference [n_cases, len(TERMS)]
+    -> [K, n_cases] (+inf where a term is not finite). The reference scores 1 on each case
+    (a little less where its metric is below the floor)."""
     floor = np.array([FLOORS[t] for t in TERMS])
     scale = np.maximum(np.asarray(reference, dtype=np.float64), floor)
     w = weights.array()
     with np.errstate(invalid="ignore"):
-        j = ((np.asarray(terms) / scale) @ w).mean(axis=-1) / w.sum()
+        j = (np.asarray(terms) / scale) @ w / w.sum()
     return np.where(np.isfinite(j), j, np.inf)
+
+
+TAILS = ("none", "cvar", "worst")
+
+
+@dataclass(frozen=True)
+class Aggregate:
+    """How the cases' scores make one objective: J = (1 - weight) mean + weight tail, the
+    tail being the mean of the worst `alpha` share of the cases (CVaR; at least one case),
+    `worst` the worst case, `none` no tail (J = the mean). Each case's score is 1 for the
+    reference, so J is 1 for it too, whatever the aggregate."""
+
+    tail: str = "none"
+    alpha: float = 0.25
+    weight: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.tail not in TAILS:
+            raise ValueError(f"tail: {self.tail!r} is not one of {', '.join(TAILS)}")
+        if not (math.isfinite(self.alpha) and 0.0 < self.alpha <= 1.0):
+            raise ValueError(f"tail: the share alpha must be in (0, 1] (got {self.alpha!r})")
+        if not (math.isfinite(self.weight) and 0.0 <= self.weight <= 1.0):
+            raise ValueError(f"tail weight: must be in [0, 1] (got {self.weight!r})")
+
+    def __call__(self, scores: np.ndarray) -> np.ndarray:
+        """[K, n_cases] -> [K]."""
+        s = np.asarray(scores, dtype=np.float64)
+        mean = s.mean(axis=-1)
+        if self.tail == "none" or self.weight == 0.0:
+            return np.asarray(mean)
+        n = s.shape[-1]
+        worst = 1 if self.tail == "worst" else max(1, math.ceil(self.alpha * n - 1e-9))
+        tail = -np.sort(-s, axis=-1)[..., :worst].mean(axis=-1)
+        with np.errstate(invalid="ignore"):
+            j = (1.0 - self.weight) * mean + self.weight * tail
+        return np.where(np.isnan(j), np.inf, j)
+
+    def text(self) -> str:
+        if self.tail == "none" or self.weight == 0.0:
+            return "the mean over the cases"
+        what = "the worst case" if self.tail == "worst" else (
+            f"the mean of the worst {self.alpha * 100:g} % of the cases (CVaR)")  # fmt: skip
+        return f"{1 - self.weight:g} x the mean over the cases + {self.weight:g} x {what}"
+
+
+MEAN = Aggregate()
+
+
+def parse_tail(text: str, weight: float) -> Aggregate:
+    """`none`, `worst` or `cvar:ALPHA` (ALPHA in (0, 1]) with the tail's weight."""
+    name, _, arg = text.strip().partition(":")
+    if name not in TAILS or (name != "cvar" and arg):
+        raise ValueError(f"{text!r}: use none, worst or cvar:ALPHA (e.g. cvar:0.25)")
+    if name == "cvar":
+        try:
+            alpha = float(arg) if arg else 0.25
+        except ValueError:
+            raise ValueError(f"{arg!r} is not a number (cvar:ALPHA, ALPHA in (0, 1])") from None
+        return Aggregate("cvar", alpha, weight)
+    return Aggregate(name, 0.25, weight)
+
+
+def score(
+    terms: np.ndarray, reference: np.ndarray, weights: Weights, aggregate: Aggregate = MEAN
+) -> np.ndarray:
+    """The objective of each candidate: terms [K, n_cases, len(TERMS)] (`case_terms`),
+    reference [n_cases, len(TERMS)] (the starting knowledge base's) -> [K]."""
+    j = aggregate(case_scores(terms, reference, weights))
+    return np.where(np.isfinite(j), j, np.inf)
+
+
+PAPER_TERMS = ("average", "overshoot", "steady", "time")
+JUMP_TERMS = ("jump", "control")
+
+
+@dataclass(frozen=True)
+class Harm:
+    """ "Do no harm": on every case, each of the paper's four metrics at most (1 + worse_pct
+    / 100) x the reference's, the largest switch jump and the largest control jump at most
+    jump_multiple x the reference's (each reference value taken at least at its floor, so
+    that a difference too small to count is not a violation)."""
+
+    worse_pct: float = 5.0
+    jump_multiple: float = 1.5
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.worse_pct) and 0.0 <= self.worse_pct <= 1000.0):
+            raise ValueError(f"the percentage must be in [0, 1000] (got {self.worse_pct!r})")
+        if not (math.isfinite(self.jump_multiple) and 1.0 <= self.jump_multiple <= 1000.0):
+            raise ValueError(
+                f"the jumps' multiple must be in [1, 1000] (got {self.jump_multiple!r})"
+            )
+
+    def limits(self, reference: np.ndarray) -> np.ndarray:
+        """The largest allowed value of each term on each case: [n, T] -> [n, T]."""
+        floor = np.array([FLOORS[t] for t in TERMS])
+        factor = np.array([1.0 + self.worse_pct / 100.0 if t in PAPER_TERMS
+                           else self.jump_multiple for t in TERMS])  # fmt: skip
+        return np.maximum(np.asarray(reference, dtype=np.float64), floor) * factor
+
+    def excess(self, terms: np.ndarray, reference: np.ndarray) -> np.ndarray:
+        """How far each term is beyond its limit, relative to it (0 within): [K, n, T]."""
+        with np.errstate(invalid="ignore"):
+            e = np.maximum(np.asarray(terms) / self.limits(reference) - 1.0, 0.0)
+        return np.where(np.isnan(e), np.inf, e)
+
+    def feasible(self, terms: np.ndarray, reference: np.ndarray) -> np.ndarray:
+        """Whether each candidate keeps every limit on every case: [K, n, T] -> [K]."""
+        return np.asarray(np.all(self.excess(terms, reference) == 0.0, axis=(-2, -1)))
+
+    def violations(self, terms: np.ndarray, reference: np.ndarray, labels: list[str],
+                   limit: int = 5) -> list[str]:  # fmt: skip
+        """One candidate's broken limits in words ([n, T] terms), at most `limit` of them."""
+        lim = self.limits(reference)
+        out = []
+        for c, i in zip(*np.nonzero(self.excess(terms[None], reference)[0]), strict=True):
+            out.append(f"{labels[c]}: {TERMS[i]} {terms[c, i]:.4g} > {lim[c, i]:.4g}")
+        return out[:limit] + ([f"and {len(out) - limit} more"] if len(out) > limit else [])
+
+    def text(self) -> str:
+        return (f"every case: the four metrics at most {self.worse_pct:g} % worse than Table "
+                f"1's, the jumps at most {self.jump_multiple:g}x")  # fmt: skip
+
+
+def parse_harm(text: str) -> Harm | None:
+    """`off`, or `PCT,MULTIPLE` (e.g. 5,1.5)."""
+    if text.strip() == "off":
+        return None
+    parts = text.split(",")
+    if len(parts) != 2:
+        raise ValueError(f"{text!r}: use PCT,MULTIPLE (e.g. 5,1.5) or off")
+    try:
+        pct, mult = (float(p) for p in parts)
+    except ValueError:
+        raise ValueError(f"{text!r}: PCT and MULTIPLE must be numbers") from None
+    return Harm(pct, mult)
+
+
+def roughness(gains: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """How much neighbouring cells' gains differ (what makes the jump at a switch): the mean,
+    over the pairs of cells next to each other in a row or a column and over the six gains, of
+    |g_a - g_b| / scale (per gain). gains [K, rows, cols, 6] -> [K]; 0 for one cell."""
+    g = np.asarray(gains, dtype=np.float64) / np.asarray(scale, dtype=np.float64)
+    diffs = []
+    if g.shape[1] > 1:
+        diffs.append(np.abs(np.diff(g, axis=1)).reshape(len(g), -1))
+    if g.shape[2] > 1:
+        diffs.append(np.abs(np.diff(g, axis=2)).reshape(len(g), -1))
+    if not diffs:
+        return np.zeros(len(g))
+    return np.asarray(np.concatenate(diffs, axis=1).mean(axis=1))
