@@ -62,7 +62,7 @@ def test_the_result_is_a_document_run_reads_with_its_provenance(capsys, tmp_path
     doc = kb.load_document(out)
     prov = read_provenance(doc)
     assert prov is not None
-    assert prov["scenarios"] == ["rear"] and prov["seeds"] == [0] and prov["budget"] == 30
+    assert prov["scenarios"] == ["rear"] and prov["seeds"] == [0, 1, 2] and prov["budget"] == 30
     assert prov["method"] == "CMA-ES" and prov["settings"]["popsize"] >= 2
     assert prov["objective"]["weights"]["time"] == 0.5 and prov["objective"]["weights"]["jump"] == 0
     assert set(prov["metrics_before"]) == set(prov["metrics_after"]) == set(Weights().__dict__)
@@ -154,17 +154,22 @@ def test_weights_are_parsed_and_checked():
     assert json.dumps(dataclasses.asdict(w))
 
 
-def test_the_report_has_its_tables_plots_held_out_check_and_pid_baseline(capsys, tmp_path):
+def test_the_report_has_every_split_against_the_pids_the_targets_and_the_plots(capsys, tmp_path):
     rep = tmp_path / "report"
     code, out, _ = cli(capsys, "--scenarios", "rear,random", "--budget", "20", "--duration", "5",
-                       "--held-out-seeds", "1", "--report", str(rep))  # fmt: skip
+                       "--validation-seeds", "100", "--test", "family:jumps,lateral",
+                       "--test-seeds", "200,201", "--report", str(rep))  # fmt: skip
     assert code == 0 and "report:" in out
     text = (rep / "README.md").read_text()
     for png in ("convergence.png", "trajectories.png", "gains.png"):
         assert (rep / png).stat().st_size > 1000
         assert f"]({png})" in text
-    assert "held-out seeds: random:1" in text and "held-out scenarios: line:0" in text
-    assert "PID, tuned" in text and "| near-ahead |" in text and "optimiser's share" in text
+    assert "## Training: 4 cases" in text and "## Validation: 1 cases" in text
+    assert "## Test: 3 cases (left out of training and validation: family:jumps, lateral)" in text
+    for controller in ("Table 1", "tuned table", "plain PID", "tuned PID"):
+        assert f"| {controller} |" in text
+    assert "## The targets on the test cases" in text and "paired bootstrap interval" in text
+    assert "| rule | gain | start | tuned |" in text and "optimiser's share" in text
 
 
 def test_the_speed_figures_script_runs_at_a_small_scale(capsys):
@@ -174,6 +179,10 @@ def test_the_speed_figures_script_runs_at_a_small_scale(capsys):
     out = json.loads(capsys.readouterr().out)
     t = out["target_local"]
     assert t["cases"] == 20 and t["candidates"] >= 4 and 0 <= t["optimiser_share"] <= 1
+    v = out["target_validated"]
+    assert v["cases"] == 20 and v["validation_cases"] == 10 and v["validated"] > 0
+    assert v["robot_steps"] > t["robot_steps"]  # the validation's steps are counted
+    assert out["validation_cost"] == pytest.approx(v["wall_s"] / t["wall_s"])
     assert {b["scenario"] for b in out["beat_table1_by_10pct"]} == {"rear", "random"}
     assert "load" in t
 
@@ -193,6 +202,25 @@ def test_ctrl_c_keeps_the_best_so_far():
     assert result.evaluations == 30 and result.objective == seen[-1] <= result.start_objective
 
 
+def test_ctrl_c_in_the_first_search_ends_the_acquisition():
+    from app.tune.fair import acquire
+
+    table = kb.default_document().to_table()
+    spec = TuneSpec(scenarios=("rear",), budget=600, popsize=10, base=SHORT, start="both")
+    searches = []
+
+    def interrupt_at_two(p):
+        if p.generation == 2:
+            raise KeyboardInterrupt
+
+    acq = acquire(spec, table, on_progress=interrupt_at_two, on_search=searches.append)
+    assert searches == ["pid", "table"] and acq.from_pid is None  # the rest is not run
+    assert acq.pid is not None and acq.pid.stop_reason.startswith("interrupted")
+    assert acq.pid.evaluations == 20
+    r = acq.chosen
+    assert r is acq.from_reference and r.evaluations == 0 and r.stop_reason.startswith("not run")
+
+
 def test_ctrl_c_on_the_command_line_writes_the_best_so_far(tmp_path):
     import os
     import signal
@@ -203,7 +231,8 @@ def test_ctrl_c_on_the_command_line_writes_the_best_so_far(tmp_path):
     out = tmp_path / "best.json"
     p = subprocess.Popen(
         [sys.executable, "-m", "app.cli", "tune", "--scenarios", "rear", "--duration", "5",
-         "--budget", "1000000", "--out", str(out)],
+         "--budget", "1000000", "--search-from", "table", "--no-baseline", "--test", "none",
+         "--out", str(out)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE,
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )  # fmt: skip

@@ -81,7 +81,41 @@ BAD = [
     ({"kb": "nope"}, 404, "kb"),
     ({"controller": "pid", "tune": "gains+thresholds"}, 422, "tune"),
     ({"controller": "pid", "store": True}, 422, "store"),
+    ({"test": ["family:nope"], "test_seeds": [200]}, 422, "test"),
+    ({"validation": ["family:rear"]}, 422, "validation_seeds"),
+    ({"validation": ["family:rear"], "validation_seeds": [-1]}, 422, "validation_seeds"),
+    ({"harm": {"worse_pct": -5}}, 422, "harm.worse_pct"),
+    ({"harm": {"jump_multiple": 0.5}}, 422, "harm.jump_multiple"),
+    ({"scenarios": ["family:rear"], "seeds": 2, "validation": ["family:rear"],
+      "validation_seeds": [1]}, 422, "validation"),
+    ({"tail": "cvar", "tail_alpha": 0}, 422, "tail_alpha"),
 ]  # fmt: skip
+
+
+def test_a_job_with_splits_reports_every_split_the_learning_curve_and_the_heat_map(
+    client: TestClient,
+) -> None:
+    body = {"scenarios": ["family:rear"], "seeds": 2, "validation": ["family:rear"],
+            "validation_seeds": [100], "test": ["family:jumps"], "test_seeds": [200, 201],
+            "budget": 20, "duration_s": 4.0, "search_from": "both", "harm": {},
+            "tail": "cvar", "smoothness": 0.1}  # fmt: skip
+    r = client.post("/api/tune", json=body)
+    assert r.status_code == 202, r.text
+    done = wait(client, r.json()["id"])
+    assert done["state"] == "done", done
+    result = done["result"]
+    assert result["selected_by"] == "validation" and set(result["searches"]) == {
+        "pid", "table", "pid_table"}  # fmt: skip
+    chk = result["check"]
+    assert [g["split"] for g in chk["groups"]] == ["train", "validation", "test"]
+    test = chk["groups"][-1]["families"]["family:jumps"]
+    assert set(test) == {"Table 1", "tuned table", "plain PID", "tuned PID", "cases"}
+    assert test["cases"] == 2 and chk["tuned_table_vs_tuned_pid"]["cases"] == 2
+    curve = result["learning_curve"]
+    assert curve and all(p["train"] is not None and p["validation"] is not None for p in curve)
+    heat = result["heatmap"]
+    assert len(heat["tuned"]["kp_a"]) == len(heat["rows"]) == 3
+    assert len(heat["tuned"]["kp_a"][0]) == len(heat["cols"]) == 3
 
 
 @pytest.mark.parametrize(("body", "status", "field"), BAD)

@@ -2,8 +2,10 @@
 /api/tune/{id}` polls its progress and result (or the websocket `/api/tune/{id}/events`
 pushes each change of it), `DELETE /api/tune/{id}` (or `POST
 .../cancel`) cancels it, keeping the best found so far, `GET /api/tune/{id}/report` is its
-report (Markdown; the plots under `.../report/{name}.png`). The search runs in a worker thread
-(app.tune.jobs); one job at a time per client address, EXPERTPID_TUNE_MAX_JOBS at once."""
+report (Markdown; the plots under `.../report/{name}.png`), `GET /api/tune/{id}/document` the
+tuned document as a file (also when the library would not take it: "done, not stored").
+The search runs in a worker thread (app.tune.jobs); one job at a time per client address,
+EXPERTPID_TUNE_MAX_JOBS at once."""
 
 from __future__ import annotations
 
@@ -21,11 +23,20 @@ from app.access import require_instructor
 from app.api.deps import Store, quote_etag
 from app.errors import BODY_RESPONSES, COMMON_RESPONSES, ApiError, Problem
 from app.tune.jobs import Busy, Job, TuneJobs
-from app.tune.objective import Weights
-from app.tune.search import TuneResult, TuneSpec, search_cases
-from kb.store import NotFound
+from app.tune.objective import Aggregate, Harm, Weights
+from app.tune.report import REPORT_FILES
+from app.tune.search import (
+    MAX_PATIENCE,
+    MAX_SMOOTHNESS,
+    MAX_VALIDATE_TOP,
+    TuneSpec,
+    planned_robot_steps,
+    split_cases,
+)
+from kb.store import NotFound, PreconditionFailed
+from sim.families import FAMILIES
 from sim.scenarios import RunSpec
-from sim.target import BUILTIN
+from sim.target import BUILTIN, FAMILY_PREFIX
 
 router = APIRouter(prefix="/api/tune", tags=["tuning"], responses=COMMON_RESPONSES)
 JOB_NOT_FOUND: dict[int | str, dict[str, Any]] = {
@@ -40,12 +51,18 @@ START_RESPONSES: dict[int | str, dict[str, Any]] = {
 
 Weight = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
 _W = Weights()
-Scenario = Literal["rear", "random", "line", "circle", "lateral"]
-REPORT_FILES = ("convergence.png", "trajectories.png", "gains.png")
+SCENARIO_NAMES = (*BUILTIN, *(FAMILY_PREFIX + f for f in FAMILIES))
+Scenario = Literal[SCENARIO_NAMES]  # type: ignore[valid-type]
+"""A built-in scenario or a family (a server reads no file a client names)."""
+MAX_SCENARIOS = len(SCENARIO_NAMES)
+MAX_SPLIT_SEEDS = 100
+SeedList = Annotated[list[Annotated[int, Field(ge=0, lt=2**63)]],
+                     Field(max_length=MAX_SPLIT_SEEDS)]  # fmt: skip
 
 
 class ObjectiveWeights(BaseModel):
-    """Weights of the objective's terms (app.tune.objective), each finite and >= 0."""
+    """Weights of the objective's terms (app.tune.objective), each finite and >= 0, their sum
+    finite."""
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)
     average: Weight = _W.average
@@ -56,19 +73,53 @@ class ObjectiveWeights(BaseModel):
     control: Weight = _W.control
 
 
+class HarmLimits(BaseModel):
+    """Do no harm (app.tune.objective.Harm): on every validation case no metric of the paper
+    more than worse_pct % worse than Table 1's, the jumps at most jump_multiple x."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)
+    worse_pct: float = Field(5.0, ge=0.0, le=1000.0)
+    jump_multiple: float = Field(1.5, ge=1.0, le=1000.0)
+
+
 class TuneRequest(BaseModel):
-    """A tuning job: what `expertpid tune` takes, for a knowledge base of the library."""
+    """A tuning job: what `expertpid tune` takes, for a knowledge base of the library. The
+    defaults are those of before the splits (one search on rear and random, chosen on
+    training); `expertpid tune`'s plan is `search_from: both` with validation and test."""
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)
     kb: str = Field("default", min_length=1, max_length=64, description="library id to tune")
     scenarios: list[Scenario] = Field(
-        default_factory=lambda: list[Scenario](["rear", "random"]),
+        default_factory=lambda: ["rear", "random"],
         min_length=1,
-        max_length=len(BUILTIN),
+        max_length=MAX_SCENARIOS,
+        description="training scenarios: built-ins or family:NAME",
     )
-    seeds: int = Field(1, ge=1, le=100)
-    budget: int = Field(300, ge=2, description="candidate evaluations")
+    seeds: int = Field(1, ge=1, le=100, description="training seeds 0..seeds-1")
+    validation: list[Scenario] = Field(
+        default_factory=list, max_length=MAX_SCENARIOS,
+        description="validation scenarios, which choose the result (none: training does)",
+    )  # fmt: skip
+    validation_seeds: SeedList = Field(default_factory=list)
+    test: list[Scenario] = Field(
+        default_factory=list, max_length=MAX_SCENARIOS,
+        description="test scenarios, never searched, reported in result.check",
+    )  # fmt: skip
+    test_seeds: SeedList = Field(default_factory=list)
+    budget: int = Field(300, ge=2, description="candidate evaluations of each search")
     objective: ObjectiveWeights = Field(default_factory=ObjectiveWeights)
+    tail: Literal["none", "worst", "cvar"] = Field("none", description="the aggregate's tail")
+    tail_alpha: float = Field(0.25, gt=0.0, le=1.0, description="cvar: the worst share")
+    tail_weight: float = Field(0.5, ge=0.0, le=1.0, description="J = (1-w) mean + w tail")
+    harm: HarmLimits | None = Field(None, description="do no harm (null: off)")
+    smoothness: float = Field(0.0, ge=0.0, le=MAX_SMOOTHNESS)
+    patience: int = Field(0, ge=0, le=MAX_PATIENCE, description="early stopping; 0: off")
+    validate_top: int = Field(3, ge=1, le=MAX_VALIDATE_TOP)
+    platform_noise: bool = False
+    search_from: Literal["table", "pid", "both"] = Field(
+        "table", description="the table's search starts from Table 1, the tuned PID or both"
+    )
+    sigma0: float = Field(0.3, gt=0.0, le=10.0)
     tune: Literal["gains", "gains+thresholds"] = "gains"
     controller: Literal["expert-smooth", "pid"] = "expert-smooth"
     seed: int = Field(0, ge=0, lt=2**32)
@@ -76,7 +127,7 @@ class TuneRequest(BaseModel):
     duration_s: float = Field(20.0, gt=0.0, le=120.0)
     store: bool = Field(False, description="store the result as a new version of `kb`")
     report: bool = Field(False, description="write a report (held-out check, plots)")
-    baseline: bool = Field(False, description="in the report, the PID tuned with the same budget")
+    baseline: bool = Field(False, description="also tune the fixed-gain PID, for the comparison")
 
 
 def get_jobs(request: Request) -> TuneJobs:
@@ -84,11 +135,9 @@ def get_jobs(request: Request) -> TuneJobs:
     return jobs
 
 
-def _spec(body: TuneRequest, max_budget: int, max_steps: float) -> TuneSpec:
+def _spec(body: TuneRequest, max_budget: int) -> TuneSpec:
     if body.budget > max_budget:
         raise ApiError(422, [f"budget: at most {max_budget} on this server (got {body.budget})"])
-    if len(set(body.scenarios)) != len(body.scenarios):
-        raise ApiError(422, ["scenarios: each scenario once"])
     if body.controller == "pid" and body.tune != "gains":
         raise ApiError(422, ["tune: the fixed-gain PID has no thresholds; use gains"])
     if body.controller == "pid" and body.store:
@@ -99,32 +148,67 @@ def _spec(body: TuneRequest, max_budget: int, max_steps: float) -> TuneSpec:
         raise ApiError(422, [f"objective: {exc}"]) from None
     spec = TuneSpec(scenarios=tuple(body.scenarios), seeds=body.seeds, budget=body.budget,
                     weights=weights, mode=body.tune, controller=body.controller, seed=body.seed,
-                    popsize=body.popsize,
-                    base=dataclasses.replace(RunSpec(), duration_s=body.duration_s))  # fmt: skip
+                    popsize=body.popsize, sigma0=body.sigma0,
+                    base=dataclasses.replace(RunSpec(), duration_s=body.duration_s),
+                    validation=tuple(body.validation),
+                    validation_seeds=tuple(body.validation_seeds), test=tuple(body.test),
+                    test_seeds=tuple(body.test_seeds),
+                    aggregate=Aggregate(body.tail, body.tail_alpha, body.tail_weight),
+                    harm=None if body.harm is None else Harm(**body.harm.model_dump()),
+                    smoothness=body.smoothness, patience=body.patience,
+                    validate_top=body.validate_top, platform_noise=body.platform_noise,
+                    start=body.search_from)  # fmt: skip
     try:
         spec.validate()
     except ValueError as exc:
         raise ApiError(422, [str(exc)]) from None
-    n_seeded = sum(body.seeds if s == "random" else 1 for s in body.scenarios)
-    work = body.budget * n_seeded * body.duration_s / spec.base.dt_s
-    if work > max_steps:
-        raise ApiError(422, [f"budget: {work:.3g} robot-steps (budget x cases x periods); at "
-                             f"most {max_steps:.3g} on this server"])  # fmt: skip
     return spec
 
 
-def _summary(result: TuneResult, doc: Any, stored: Any) -> dict[str, Any]:
-    def finite(v: float) -> float | None:
-        return float(v) if math.isfinite(v) else None
+def _finite(v: float | None) -> float | None:
+    return None if v is None or not math.isfinite(v) else float(v)
 
+
+def _searches(acq: Any) -> dict[str, Any]:
+    out = {}
+    for key, r in (("pid", acq.pid), ("table", acq.from_reference), ("pid_table", acq.from_pid)):
+        if r is None:
+            continue
+        out[key] = {
+            "started_from": r.start_label,
+            "objective_before": _finite(r.start_objective),
+            "objective_after": _finite(r.objective),
+            "validation_objective_before": _finite(r.start_validation_objective),
+            "validation_objective_after": _finite(r.validation_objective),
+            "feasible": r.feasible,
+            "evaluations": r.evaluations,
+            "validation_evaluations": r.validation_evaluations,
+            "generations": r.generations,
+            "stopped": r.stop_reason,
+            "learning_curve": r.curve,
+        }
+        if key == "pid":
+            out[key]["gains"] = [float(g) for g in r.gains[0, 0]]
+    return out
+
+
+def _summary(acq: Any, doc: Any, stored: Any, extra: dict[str, Any]) -> dict[str, Any]:
+    result = acq.chosen
     return {
-        "objective_before": finite(result.start_objective),
-        "objective_after": finite(result.objective),
+        "objective_before": _finite(result.start_objective),
+        "objective_after": _finite(result.objective),
+        "validation_objective_before": _finite(result.start_validation_objective),
+        "validation_objective_after": _finite(result.validation_objective),
+        "selected_by": result.selected_by,
+        "kept": acq.chosen_start,
         "evaluations": result.evaluations,
+        "evaluations_all_searches": acq.evaluations,
         "generations": result.generations,
         "stopped": result.stop_reason,
-        "wall_s": round(result.wall_s, 3),
+        "wall_s": round(acq.wall_s, 3),
         "optimiser_share": round(result.optimiser_share, 4),
+        "searches": _searches(acq),
+        "learning_curve": result.curve,
         "document": doc.model_dump(mode="json"),
         "stored": None
         if stored is None
@@ -133,7 +217,24 @@ def _summary(result: TuneResult, doc: Any, stored: Any) -> dict[str, Any]:
             "version": stored.version,
             "etag": quote_etag(stored.etag),
         },
+        **extra,
     }
+
+
+def _store(store: Any, body: TuneRequest, stored: Any, doc: Any) -> tuple[Any, dict[str, Any]]:
+    """The result as a new version, if nobody wrote one meanwhile; else kept in the job
+    ("done, not stored: conflict")."""
+    try:
+        saved = store.update(body.kb, lambda _c: doc, frozenset({stored.etag}), "replace")
+    except PreconditionFailed:
+        why = (f"conflict: {body.kb} was changed while tuning (version {stored.version} was "
+               "read at the start); the tuned document is in result.document and at "
+               "document")  # fmt: skip
+        return None, {"store": {"status": "conflict", "message": why}}
+    except NotFound:
+        why = f"gone: {body.kb} was deleted while tuning; the tuned document is in the result"
+        return None, {"store": {"status": "gone", "message": why}}
+    return saved, {"store": {"status": "stored", "message": None}}
 
 
 @router.post("", status_code=202, summary="start a tuning job", responses=START_RESPONSES)
@@ -142,33 +243,54 @@ async def start_tune(body: TuneRequest, request: Request, response: Response,
     settings = request.app.state.settings
     if body.store:  # a write to the shared library: the instructor's, when a token is set
         require_instructor(request)
-    spec = _spec(body, settings.tune_max_budget, settings.tune_max_robot_steps)
+    spec = _spec(body, settings.tune_max_budget)
     try:
         stored = await to_thread.run_sync(lambda: store.get(body.kb))
     except NotFound:
         raise ApiError(404, [f"kb: no knowledge base {body.kb!r}"]) from None
     table = stored.document.to_table()
-    await to_thread.run_sync(lambda: search_cases(spec, table, "expert-smooth"))  # compiles
 
-    def work(job: Job, on_progress: Any) -> tuple[TuneResult, dict[str, Any]]:
-        from app.tune.output import tuned_document
-        from app.tune.search import tune
+    def prepare() -> float:
+        for split in ("train", "validation", "test"):
+            split_cases(spec, split, table, "expert-smooth")  # compiles
+        return planned_robot_steps(spec, table, body.baseline)
+
+    work_steps = await to_thread.run_sync(prepare)
+    if work_steps > settings.tune_max_robot_steps:
+        raise ApiError(422, [f"budget: {work_steps:.3g} robot-steps (budget x cases x periods, "
+                             f"every search and the check); at most "
+                             f"{settings.tune_max_robot_steps:.3g} on this server"])  # fmt: skip
+
+    def work(job: Job, on_progress: Any) -> tuple[Any, dict[str, Any]]:
+        from app.tune.check import check, result_heatmap
+        from app.tune.fair import acquire
+        from app.tune.output import acquisition_summary, tuned_document
+        from app.tune.search import tuned_table
 
         label = f"library {body.kb} version {stored.version}"
-        result = tune(spec, table, on_progress=on_progress, should_stop=job.cancel.is_set)
-        doc = tuned_document(stored.document, result, label)
+        acq = acquire(spec, table, on_progress=on_progress, should_stop=job.cancel.is_set,
+                      baseline=body.baseline)  # fmt: skip
+        result = acq.chosen
+        doc = tuned_document(stored.document, result, label, acquisition_summary(acq))
+        job.document = doc
+        extra: dict[str, Any] = {"store": None, "heatmap": result_heatmap(table, acq)}
         saved = None
         if body.store and not job.cancel.is_set():
-            saved = store.update(body.kb, lambda _c: doc, frozenset({stored.etag}), "replace")
-        if job.report_dir is not None and not job.cancel.is_set():
+            saved, store_info = _store(store, body, stored, doc)
+            extra.update(store_info)
+            if saved is None:
+                job.note = f"done, not stored: {store_info['store']['message']}"
+        chk = None
+        if not job.cancel.is_set():
+            tuned = None if spec.controller == "pid" else tuned_table(table, result)
+            pid = None if acq.pid is None else tuple(float(g) for g in acq.pid.gains[0, 0])
+            chk = check(spec, table, tuned, pid)
+            extra["check"] = chk.to_dict()
+        if job.report_dir is not None and chk is not None:
             from app.tune.report import write_report
 
-            baseline = None
-            if body.baseline and spec.controller != "pid":
-                pid = dataclasses.replace(spec, controller="pid", mode="gains")
-                baseline = tune(pid, table, should_stop=job.cancel.is_set)
-            write_report(job.report_dir, stored.document, result, baseline)
-        return result, _summary(result, doc, saved)
+            write_report(job.report_dir, stored.document, acq, chk)
+        return result, _summary(acq, doc, saved, extra)
 
     client = request.client.host if request.client else "unknown"
     try:
@@ -248,6 +370,23 @@ async def get_report_file(job_id: str, name: str, request: Request) -> Response:
     if name not in REPORT_FILES or job.report_dir is None or job.state != "done":
         raise ApiError(404, [f"name: no {name!r} in this job's report"])
     return FileResponse(job.report_dir / name, media_type="image/png")
+
+
+@router.get(
+    "/{job_id}/document",
+    summary="the tuned knowledge base as a file (also when it was not stored)",
+    responses={**JOB_NOT_FOUND, 409: {"model": Problem, "description": "Not done yet"}},
+)
+async def get_document(job_id: str, request: Request) -> Response:
+    job = _job(request, job_id)
+    if job.document is None:
+        raise ApiError(409, [f"document: the job is {job.state}; its document comes when it "
+                             "has a result"])  # fmt: skip
+    from kb.document import dump_document
+
+    text = dump_document(job.document)
+    return Response(text, media_type="application/json", headers={
+        "Content-Disposition": f'attachment; filename="tuned-{job.id}.json"'})  # fmt: skip
 
 
 EVENT_POLL_S = 0.1

@@ -1,4 +1,5 @@
-"""Tuning jobs of the web app: each runs `app.tune.search.tune` in a worker thread of its own
+"""Tuning jobs of the web app: each runs an acquisition (`app.tune.fair.acquire`) in a worker
+thread of its own
 (the kernel releases the GIL; the event loop never runs a search), reports its progress
 through a snapshot read by polling, and stops at the next generation when cancelled.
 
@@ -50,6 +51,8 @@ class Job:
     result: dict[str, Any] | None = None
     error: str | None = None
     report_dir: Path | None = None
+    note: str | None = None  # e.g. "done, not stored: conflict: ..."
+    document: Any = None  # the tuned document, once there is a result
     cancel: threading.Event = field(default_factory=threading.Event)
     thread: threading.Thread | None = None
 
@@ -65,11 +68,13 @@ class Job:
             "eta_s": None if self.eta_s is None else round(self.eta_s, 3),
             "result": self.result,
             "error": self.error,
+            "note": self.note,
             "report": self.report_dir is not None and self.state == "done",
         }
 
 
 Work = Callable[[Job, Callable[[Progress], None]], tuple[TuneResult, dict[str, Any]]]
+"""A job's work: the search's result (the one kept) and the job's result (JSON-ready)."""
 
 
 class TuneJobs:

@@ -38,9 +38,44 @@ def _terms(values: np.ndarray) -> dict[str, float | None]:
     return {t: (float(v) if math.isfinite(v) else None) for t, v in zip(TERMS, values, strict=True)}
 
 
-def provenance(result: TuneResult, source: str) -> dict[str, Any]:
+def _opt(v: float | None) -> float | None:
+    return None if v is None or not math.isfinite(v) else float(v)
+
+
+def _split(result: TuneResult) -> dict[str, Any]:
+    """What the splits, the aggregate and the limits were, and what chose the result."""
     spec = result.spec
-    return {
+    out: dict[str, Any] = {
+        "validation": {
+            "scenarios": list(spec.validation),
+            "seeds": list(spec.validation_seeds),
+            "cases": len(result.validation_labels),
+        },
+        "test": {"scenarios": list(spec.test), "seeds": list(spec.test_seeds)},
+        "selected_by": result.selected_by,
+        "aggregate": spec.aggregate.text(),
+        "do_no_harm": None if spec.harm is None else spec.harm.text(),
+        "smoothness": spec.smoothness,
+        "patience": spec.patience,
+        "validate_top": spec.validate_top,
+        "platform_noise": spec.platform_noise,
+        "started_from_gains": result.start_label,
+    }
+    if result.validation_labels:
+        out["validation_objective_before"] = _opt(result.start_validation_objective)
+        out["validation_objective_after"] = _opt(result.validation_objective)
+        out["feasible"] = result.feasible
+        if result.validation_terms is not None:
+            out["validation_metrics_after"] = _terms(mean_terms(result.validation_terms))
+    return out
+
+
+def provenance(result: TuneResult, source: str, acquisition: dict[str, Any] | None = None
+               ) -> dict[str, Any]:  # fmt: skip
+    """The provenance of a tuned document: the search that chose it (`result`) and, for an
+    acquisition (app.tune.fair), what the other searches found."""
+    spec = result.spec
+    prov = {
         "kind": PROVENANCE_KIND,
         "project_version": project_version(),
         "started_from": source,
@@ -69,7 +104,33 @@ def provenance(result: TuneResult, source: str) -> dict[str, Any]:
         "objective_after": result.objective,
         "metrics_before": _terms(mean_terms(result.start_terms)),
         "metrics_after": _terms(mean_terms(result.terms)),
+        **_split(result),
     }
+    if acquisition is not None:
+        prov["acquisition"] = acquisition
+    return prov
+
+
+def acquisition_summary(acq: Any) -> dict[str, Any]:
+    """What each search of an acquisition (app.tune.fair.Acquired) found, for the provenance:
+    nothing that changes from one run of the same command to the next."""
+    out: dict[str, Any] = {"kept": acq.chosen_start}
+    for key, r in (("pid", acq.pid), ("from_table1", acq.from_reference),
+                   ("from_pid", acq.from_pid)):  # fmt: skip
+        if r is None:
+            continue
+        out[key] = {
+            "objective_before": _opt(r.start_objective),
+            "objective_after": _opt(r.objective),
+            "validation_objective_before": _opt(r.start_validation_objective),
+            "validation_objective_after": _opt(r.validation_objective),
+            "feasible": r.feasible,
+            "evaluations": r.evaluations,
+            "stopped": r.stop_reason,
+        }
+    if acq.pid is not None:
+        out["pid"]["gains"] = [float(g) for g in acq.pid.gains[0, 0]]
+    return out
 
 
 def result_duration(result: TuneResult) -> float | None:
@@ -93,7 +154,10 @@ def _gains_of(rule: dict[str, Any]) -> np.ndarray:
 
 
 def tuned_document(
-    start: KnowledgeBaseDocument, result: TuneResult, source: str
+    start: KnowledgeBaseDocument,
+    result: TuneResult,
+    source: str,
+    acquisition: dict[str, Any] | None = None,
 ) -> KnowledgeBaseDocument:
     """The starting document with the tuned gains (and thresholds), provenance in `notes`.
     For the fixed-gain PID: a one-rule document (an expert PID with one rule is that PID)."""
@@ -116,16 +180,23 @@ def tuned_document(
         data["angle_thresholds_deg"] = [float(v) for v in np.degrees(a)]
         name = f"{start.name} (tuned)"
     data["name"] = name[:MAX_NAME]
-    prov = provenance(result, source)
+    prov = provenance(result, source, acquisition)
+    chosen_on = "training"
+    if result.validation_objective is not None:
+        before = result.start_validation_objective
+        chosen_on = (f"validation (objective {result.validation_objective:.4g} against "
+                     f"{math.nan if before is None else before:.4g} at the start)")  # fmt: skip
     data["description"] = (
         f"Tuned by `expertpid tune` (CMA-ES, {result.evaluations} evaluations) from {source} "
         f"on {', '.join(result.spec.scenarios)}: objective {result.objective:.4g} against "
-        f"{result.start_objective:.4g} at the start (1.0 = the starting knowledge base). "
-        "Provenance: the JSON in notes."
+        f"{result.start_objective:.4g} at the start (1.0 = the starting knowledge base); "
+        f"chosen on {chosen_on}. Provenance: the JSON in notes."
     )[:MAX_DESCRIPTION]
     notes = json.dumps(prov, separators=(",", ":"), allow_nan=False)
-    if len(notes) > MAX_NOTES:
-        prov["cases"] = f"{len(result.labels)} cases (list left out: too long)"
+    for key in ("cases", "acquisition"):  # the longest parts go first when it is too long
+        if len(notes) <= MAX_NOTES:
+            break
+        prov[key] = f"left out: the provenance is limited to {MAX_NOTES} characters"
         notes = json.dumps(prov, separators=(",", ":"), allow_nan=False)
     data["notes"] = notes[:MAX_NOTES]
     return _validate(data, "tuned knowledge base")

@@ -1,12 +1,14 @@
-"""The report of a tuning run (`--report DIR`): README.md and PNG plots (matplotlib, Agg).
+"""The report of an acquisition (`--report DIR`, and a job's report over REST): README.md and
+PNG plots (matplotlib, Agg).
 
-- the objective's terms before and after on the searched cases;
-- a held-out check: the paper's four metrics (and the switch jump) on seeds after the
-  searched ones and on built-in scenarios the search did not use, for the starting knowledge
-  base, the tuned one, the fixed-gain PID as Table 1 gives it and, if it was run, the
-  fixed-gain PID tuned with the same budget; which metric improved and which did not;
-- the convergence of the objective, trajectories of a few scenarios, the gains changed cell
-  by cell; the timing (wall time, the optimiser's share, candidates/s, robot-steps/s).
+- what was searched: the splits, the objective, its aggregate, the limits, each search (the
+  PID, the table from Table 1, the table from the tuned PID) and which one was kept;
+- per split and per family, each term for Table 1, the tuned table, the plain PID and the
+  tuned PID (app.tune.check: flown again from the gains, not copied from the searches);
+- the issue's targets on the test families, and the tuned table against the tuned PID with
+  a paired bootstrap interval over the test cases, whichever way it comes out;
+- the learning curves (training and validation), trajectories of a few cases, the tuned
+  table as the page's grid (a heat map of each gain), the gains changed; the timing.
 """
 
 from __future__ import annotations
@@ -17,104 +19,108 @@ from typing import Any
 
 import numpy as np
 
-from app.tune.objective import TERMS, case_terms, mean_terms, score
+from app.tune.check import Check, Group, result_heatmap
+from app.tune.fair import Acquired
+from app.tune.objective import TERMS
 from app.tune.search import TERM_LABELS, TuneResult, search_cases, tuned_table
-from sim.engine import evaluate_gains, simulate
+from sim.engine import simulate
 from sim.expert import GAIN_NAMES, RuleTable
-from sim.target import BUILTIN
 
-__all__ = ["held_out_check", "write_report"]
+__all__ = ["REPORT_FILES", "write_report"]
 
 UNITS = {"average": "m", "overshoot": "m", "steady": "m", "time": "s", "jump": "", "control": ""}
 TRAJECTORY_SCENARIOS = 3
+REPORT_FILES = ("convergence.png", "trajectories.png", "gains.png")
+SEARCH_LABELS = {"pid": "PID", "table": "table from Table 1", "pid-table": "table from the PID"}
 
 
-def _cols(result: TuneResult, table: RuleTable) -> RuleTable:
-    return tuned_table(table, result)
-
-
-def held_out_check(
-    start: RuleTable, result: TuneResult, baseline: TuneResult | None, held_out_seeds: int
-) -> dict[str, Any]:
-    """Term means [len(TERMS)] per controller on the held-out cases (seeds after the searched
-    ones for seeded scenarios, and the built-in scenarios not searched, seed 0)."""
-    spec = result.spec
-    seeds = list(range(spec.seeds, spec.seeds + held_out_seeds))
-    groups: dict[str, tuple[list[str], list[int]]] = {}
-    seeded = [s for s in spec.scenarios if s == "random"]
-    if seeded and seeds:
-        groups["held-out seeds"] = (seeded, seeds)
-    others = [s for s in BUILTIN if s not in spec.scenarios]
-    if others:
-        groups["held-out scenarios"] = (others, [0])
-    out: dict[str, Any] = {}
-    pid_start = np.asarray(spec.base.pid_gains, dtype=np.float64).reshape(1, 1, 1, 6)
-    for group, (names, seed_list) in groups.items():
-        rows: dict[str, np.ndarray] = {}
-        cases, labels = search_cases(spec, start, "expert-smooth", names, seed_list)
-        if result.spec.controller != "pid":
-            tuned = _cols(result, start)
-            gains = np.stack([start.gains, tuned.gains])
-            d = np.stack([start.distance_thresholds_m, tuned.distance_thresholds_m])
-            a = np.stack([start.angle_thresholds_rad, tuned.angle_thresholds_rad])
-            m = evaluate_gains(cases, gains, d, a)
-            terms = case_terms(m)
-            rows["Table 1, expert-smooth"] = terms[0]
-            rows["tuned, expert-smooth"] = terms[1]
-        else:
-            rows["Table 1, expert-smooth"] = case_terms(evaluate_gains(cases, start.gains[None]))[0]
-        pid_cases, _ = search_cases(spec, start, "pid", names, seed_list)
-        pid_gains = [pid_start]
-        if result.spec.controller == "pid":
-            pid_gains.append(result.gains[None])
-        elif baseline is not None:
-            pid_gains.append(baseline.gains[None])
-        pm = case_terms(evaluate_gains(pid_cases, np.concatenate(pid_gains)))
-        rows["PID, Table 1's gains"] = pm[0]
-        if len(pm) > 1:
-            rows["PID, tuned"] = pm[1]
-        ref = rows["Table 1, expert-smooth"]
-        objective = {k: float(score(v[None], ref, spec.weights)[0]) for k, v in rows.items()}
-        rows = {k: mean_terms(v) for k, v in rows.items()}
-        out[group] = {
-            "cases": [f"{n}:{s}" for n, s in labels],
-            "terms": rows,
-            "objective": objective,
-        }
-    return out
-
-
-def _fmt(v: float, unit: str) -> str:
-    if not math.isfinite(v):
+def _fmt(v: float | None, unit: str = "") -> str:
+    if v is None or not math.isfinite(v):
         return "n/a"
     return f"{v:.4g} {unit}".rstrip()
 
 
-def _terms_table(rows: dict[str, np.ndarray], objective: dict[str, float] | None) -> list[str]:
-    names = list(rows)
-    lines = ["| term | " + " | ".join(names) + " |", "|---" * (len(names) + 1) + "|"]
-    for i, t in enumerate(TERMS):
-        cells = " | ".join(_fmt(float(rows[n][i]), UNITS[t]) for n in names)
-        lines.append(f"| {TERM_LABELS[t]} | {cells} |")
-    if objective is not None:
-        lines.append("| **objective** | " + " | ".join(f"{objective[n]:.4f}" for n in names) + " |")
+def _group_table(g: Group, controllers: tuple[str, ...]) -> list[str]:
+    head = "| family | controller | " + " | ".join(TERM_LABELS[t] for t in TERMS)
+    lines = [head + " | objective |", "|---" * (len(TERMS) + 3) + "|"]
+    for fam in [*g.families, None]:
+        for k, c in enumerate(controllers):
+            name = ("**all**" if fam is None else f"{fam}") if k == 0 else ""
+            cells = " | ".join(_fmt(float(v), UNITS[t])
+                               for t, v in zip(TERMS, g.means(c, fam), strict=True))  # fmt: skip
+            lines.append(f"| {name} | {c} | {cells} | {_fmt(g.objective(c, fam))} |")
     return lines
 
 
-def _verdicts(rows: dict[str, np.ndarray], before: str, after: str) -> list[str]:
-    out = []
-    for i, t in enumerate(TERMS):
-        b, a = float(rows[before][i]), float(rows[after][i])
-        if not (math.isfinite(a) and math.isfinite(b)):
-            word = "not comparable (a run diverged)"
-        elif a < b * (1 - 1e-9):
-            word = f"improved ({(1 - a / b) * 100 if b else 0:.1f} % lower)"
-        elif a <= b * (1 + 1e-9):
-            word = "unchanged"
+def _searches(acq: Acquired) -> list[str]:
+    lines = [
+        "| search | started from | training objective (start -> result) | validation "
+        "objective (start -> result) | keeps the limits | evaluations | stopped |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for key, r in (("pid", acq.pid), ("table", acq.from_reference), ("pid-table", acq.from_pid)):
+        if r is None:
+            continue
+        chosen = " (**kept**)" if r is acq.chosen and key != "pid" else ""
+        val = (f"{_fmt(r.start_validation_objective)} -> {_fmt(r.validation_objective)}"
+               if r.validation_objective is not None else "-")  # fmt: skip
+        feas = "-" if r.feasible is None else ("yes" if r.feasible else "**no**")
+        lines.append(
+            f"| {SEARCH_LABELS[key]}{chosen} | {r.start_label} | {_fmt(r.start_objective)} -> "
+            f"{_fmt(r.objective)} | {val} | {feas} | {r.evaluations} + "
+            f"{r.validation_evaluations} validated | {r.stop_reason} |"
+        )
+    return lines
+
+
+def _targets(chk: Check) -> list[str]:
+    t = chk.targets
+    if t is None:
+        return []
+    lines = ["## The targets on the test cases", ""]
+    if t["no_metric_worse"]:
+        pct = t["no_metric_worse_than_pct"]
+        lines.append(f"- No metric of the paper on any test family is more than {pct:g} % "
+                     "worse than Table 1's: **met**.")  # fmt: skip
+    else:
+        lines.append(f"- Metrics more than {t['no_metric_worse_than_pct']:g} % worse than "
+                     "Table 1's: **not met**:")  # fmt: skip
+        for w in t["worse"]:
+            lines.append(f"  - {w['family']}, {TERM_LABELS[w['term']]}: {_fmt(w['tuned'])} "
+                         f"against {_fmt(w['table1'])} ({_fmt(w['pct'])} % worse)")  # fmt: skip
+    word = "**met**" if t["objective_better"] else "**not met**"
+    lines.append(f"- The objective on average over the test cases: {_fmt(t['objective_tuned'])} "
+                 f"against Table 1's {_fmt(t['objective_table1'])}: {word}.")  # fmt: skip
+    ratios = ", ".join(f"{j['family']} {_fmt(j['ratio'])}x"
+                       for j in t["control_jump_ratio_by_family"])  # fmt: skip
+    word = "**met**" if t["control_jump_ok"] else "**not met**"
+    lines.append(
+        f"- The largest control jump at most {t['control_jump_multiple']:g}x Table 1's: "
+        f"{word} (family means: {ratios}; the largest over every test case "
+        f"{_fmt(t['largest_control_jump_tuned'])} against "
+        f"{_fmt(t['largest_control_jump_table1'])})."
+    )
+    b = chk.bootstrap
+    if b is not None:
+        lines += ["", "## The tuned table against the tuned PID", ""]
+        if b["mean"] is None:
+            lines.append(f"Not comparable: {b['verdict']}.")
         else:
-            word = f"**not improved** ({(a / b - 1) * 100 if b else math.inf:.1f} % higher)"
-        out.append(f"- {TERM_LABELS[t]}: {word}")
-    return out
+            lines.append(
+                f"Over the {b['cases']} test cases, the mean per-case score of the tuned table "
+                f"minus the tuned PID's is {b['mean']:+.4f} (negative: the table is better), "
+                f"{b['level'] * 100:g} % paired bootstrap interval [{b['low']:+.4f}, "
+                f"{b['high']:+.4f}] ({b['resamples']} resamples of each family's seeds); the "
+                f"table was better in {b['share_a_better'] * 100:.1f} % of the resamples. "
+                f"Verdict: **{b['verdict']}**."
+            )
+            lines.append("")
+            lines.append(
+                "The PID scores 0 on the switch jump (it has no rules to switch), so a table "
+                "that flies exactly like it scores a little worse on that term; the paper's "
+                "four metrics and the control jump are measured alike."
+            )
+    return [*lines, ""]
 
 
 def _plot_convergence(path: Path, runs: dict[str, TuneResult]) -> None:
@@ -125,12 +131,15 @@ def _plot_convergence(path: Path, runs: dict[str, TuneResult]) -> None:
 
     fig, ax = plt.subplots(figsize=(7, 4))
     for label, r in runs.items():
-        if not r.history:
+        if not r.curve:
             continue
-        ev, gen, best = zip(*r.history, strict=True)
-        ax.plot(ev, best, label=f"{label}: best so far")
-        ax.plot(ev, gen, ".", alpha=0.4, label=f"{label}: generation's best")
-    ax.axhline(1.0, color="grey", lw=0.8, ls="--", label="Table 1, expert-smooth")
+        ev = [p["evaluations"] for p in r.curve]
+        train = [p["train_best"] for p in r.curve]
+        (line,) = ax.plot(ev, train, label=f"{label}: training (best so far)")
+        if r.validation_labels:
+            val = [p["validation"] for p in r.curve]
+            ax.plot(ev, val, "--", color=line.get_color(), label=f"{label}: validation (chosen)")
+    ax.axhline(1.0, color="grey", lw=0.8, ls=":", label="Table 1, expert-smooth")
     ax.set_xlabel("candidate evaluations")
     ax.set_ylabel("objective (1 = Table 1)")
     ax.legend(fontsize=7)
@@ -139,30 +148,33 @@ def _plot_convergence(path: Path, runs: dict[str, TuneResult]) -> None:
     plt.close(fig)
 
 
-def _plot_trajectories(path: Path, start: RuleTable, result: TuneResult) -> list[str]:
+def _plot_trajectories(path: Path, start: RuleTable, acq: Acquired) -> list[str]:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    result = acq.chosen
     spec = result.spec
-    ctl = "pid" if spec.controller == "pid" else "expert-smooth"
-    names = list(spec.scenarios[:TRAJECTORY_SCENARIOS])
+    names = list(spec.test[:TRAJECTORY_SCENARIOS] or spec.scenarios[:TRAJECTORY_SCENARIOS])
+    seed = (spec.test_seeds or spec.train_seeds)[0]
     fig, axes = plt.subplots(1, len(names), figsize=(4.5 * len(names), 4.2), squeeze=False)
-    if ctl == "pid":
-        before = RuleTable.single_rule(tuple(spec.base.pid_gains))  # type: ignore[arg-type]
-        after = RuleTable.single_rule(tuple(float(g) for g in result.gains[0, 0]))  # type: ignore[arg-type]
+    flown: list[tuple[str, RuleTable, str]] = [("Table 1", start, "expert-smooth")]
+    if spec.controller == "pid":
+        flown.append(("tuned PID", RuleTable.single_rule(tuple(result.gains[0, 0])), "pid"))
     else:
-        before, after = start, tuned_table(start, result)
+        flown.append(("tuned table", tuned_table(start, result), "expert-smooth"))
+        if acq.pid is not None:
+            flown.append(("tuned PID", RuleTable.single_rule(tuple(acq.pid.gains[0, 0])), "pid"))
     for ax, name in zip(axes[0], names, strict=True):
-        for label, tbl, style in (("before", before, "-"), ("tuned", after, "-")):
+        for k, (label, tbl, ctl) in enumerate(flown):
             pid = [float(g) for g in tbl.gains[0, 0]] if ctl == "pid" else None
-            cases, _ = search_cases(spec, tbl, ctl, [name], [0], pid_gains=pid)
+            cases, _ = search_cases(spec, tbl, ctl, [name], [seed], pid_gains=pid)
             tr = simulate(cases[0]).trace.columns
-            if label == "before":
+            if k == 0:
                 ax.plot(tr["target_x"], tr["target_y"], "k--", lw=1, label="UAV (reference)")
-            ax.plot(tr["x"], tr["y"], style, lw=1.3, label=f"UGV, {label}")
-        ax.set_title(f"{name}, seed 0")
+            ax.plot(tr["x"], tr["y"], lw=1.3, label=f"UGV, {label}")
+        ax.set_title(f"{name}, seed {seed}")
         ax.set_aspect("equal", adjustable="datalim")
         ax.set_xlabel("x [m]")
         ax.set_ylabel("y [m]")
@@ -170,28 +182,35 @@ def _plot_trajectories(path: Path, start: RuleTable, result: TuneResult) -> list
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
-    return names
+    return [f"{n}, seed {seed}" for n in names]
 
 
-def _plot_gains(path: Path, result: TuneResult, rule_names: tuple[str, ...]) -> None:
+def _plot_gains(path: Path, heat: dict[str, Any]) -> None:
+    """One heat map per gain, laid out as the page's grid (rows: distance, columns: angle)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    before = result.start_gains.reshape(-1, 6)
-    after = result.gains.reshape(-1, 6)
-    change = (after - before) / np.maximum(before, 0.05)
-    fig, ax = plt.subplots(figsize=(6, 0.45 * len(before) + 1.5))
-    lim = max(float(np.abs(change).max()), 1e-6)
-    im = ax.imshow(change, cmap="RdBu_r", vmin=-lim, vmax=lim, aspect="auto")
-    ax.set_xticks(range(6), GAIN_NAMES)
-    ax.set_yticks(range(len(before)), rule_names[: len(before)])
-    for i in range(len(before)):
-        for j in range(6):
-            ax.text(j, i, f"{after[i, j]:.3g}", ha="center", va="center", fontsize=7)
-    fig.colorbar(im, ax=ax, label="change / max(start gain, 0.05)")
-    ax.set_title("tuned gains (text) and their change")
+    rows, cols = heat["rows"], heat["cols"]
+    fig, axes = plt.subplots(2, 3, figsize=(3.2 * 3 + 1, (0.5 * len(rows) + 1.6) * 2),
+                             squeeze=False)  # fmt: skip
+    for ax, name in zip(axes.reshape(-1), GAIN_NAMES, strict=True):
+        grid = np.array(heat["tuned"][name])
+        im = ax.imshow(grid, cmap="viridis", aspect="auto")
+        ax.set_xticks(range(len(cols)), cols, fontsize=6, rotation=20)
+        ax.set_yticks(range(len(rows)), rows, fontsize=6)
+        start = np.array(heat["start"][name]) if "start" in heat else None
+        for i in range(grid.shape[0]):
+            for j in range(grid.shape[1]):
+                text = f"{grid[i, j]:.3g}"
+                if start is not None:
+                    text += f"\n({start[i, j]:.3g})"
+                ax.text(j, i, text, ha="center", va="center", fontsize=6, color="w")
+        ax.set_title(name, fontsize=9)
+        fig.colorbar(im, ax=ax, shrink=0.8)
+    fig.suptitle("tuned gains per cell (Table 1's in brackets); rows e_l, columns |e_a|",
+                 fontsize=9)  # fmt: skip
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -215,78 +234,74 @@ def _timing(label: str, r: TuneResult) -> str:
     cps = r.evaluations / r.wall_s if r.wall_s else 0.0
     rps = r.robot_steps / r.wall_s if r.wall_s else 0.0
     return (
-        f"| {label} | {r.evaluations} | {r.generations} x {r.popsize} | {r.wall_s:.2f} s | "
-        f"{r.optimiser_share * 100:.1f} % | {cps:.0f} | {rps:.3g} | {r.stop_reason} |"
+        f"| {label} | {r.evaluations} + {r.validation_evaluations} | {r.generations} x "
+        f"{r.popsize} | {r.wall_s:.2f} s | {r.optimiser_share * 100:.1f} % | {cps:.0f} | "
+        f"{rps:.3g} | {r.stop_reason} |"
     )
 
 
-def write_report(
-    directory: str | Path,
-    start_doc: Any,
-    result: TuneResult,
-    baseline: TuneResult | None = None,
-    held_out_seeds: int = 3,
-) -> Path:
+def write_report(directory: str | Path, start_doc: Any, acq: Acquired, chk: Check) -> Path:
     """Write DIR/README.md and its PNGs; returns the Markdown file's path."""
     out = Path(directory)
     out.mkdir(parents=True, exist_ok=True)
     start = start_doc.to_table()
+    result = acq.chosen
     spec = result.spec
-    runs = {("PID" if spec.controller == "pid" else "expert-smooth"): result}
-    if baseline is not None:
-        runs["PID (same budget)"] = baseline
+    base = spec.base
     md = [f"# Tuning report: {start_doc.name}", ""]
+    split_text = [f"training {', '.join(spec.scenarios)} x seeds 0..{spec.seeds - 1} "
+                  f"({len(result.labels)} cases)"]  # fmt: skip
+    if spec.validation:
+        split_text.append(f"validation {', '.join(spec.validation)} x seeds "
+                          f"{_seeds_text(spec.validation_seeds)} "
+                          f"({len(result.validation_labels)} cases)")  # fmt: skip
+    if spec.test:
+        split_text.append(f"test {', '.join(spec.test)} x seeds {_seeds_text(spec.test_seeds)}")
     md += [
-        f"Searched: {spec.controller}, {spec.mode}, on {', '.join(spec.scenarios)} with seeds "
-        f"0..{spec.seeds - 1} ({len(result.labels)} cases of "
-        f"{spec.base.duration_s or 20:g} s at {1 / spec.base.dt_s:g} Hz); CMA-ES (cma), "
-        f"seed {spec.seed}, budget {spec.budget} evaluations, sigma0 {spec.sigma0:g}. "
-        f"Objective weights: {spec.weights.text()} (1 = Table 1 with expert-smooth on the "
-        "searched cases).",
-        "",
-        "## The searched cases, before and after",
-        "",
-    ]
-    rows = {"start": mean_terms(result.start_terms), "tuned": mean_terms(result.terms)}
-    objective = {"start": result.start_objective, "tuned": result.objective}
-    if baseline is not None:
-        rows["PID, Table 1's gains"] = mean_terms(baseline.start_terms)
-        rows["PID, tuned"] = mean_terms(baseline.terms)
-        objective["PID, Table 1's gains"] = baseline.start_objective
-        objective["PID, tuned"] = baseline.objective
-    md += [*_terms_table(rows, objective), ""]
-    check = held_out_check(start, result, baseline, held_out_seeds)
-    md += ["## Held-out check", ""]
-    if not check:
-        md += ["No held-out cases (every built-in scenario was searched and no seed is left).", ""]
-    for group, data in check.items():
-        md += [f"### {group}: {', '.join(data['cases'])}", ""]
-        md += [*_terms_table(data["terms"], data["objective"]), ""]
-        tuned_key = "PID, tuned" if spec.controller == "pid" else "tuned, expert-smooth"
-        before_key = (
-            "PID, Table 1's gains" if spec.controller == "pid" else "Table 1, expert-smooth"
+        f"Cases of {base.duration_s or 20:g} s at {1 / base.dt_s:g} Hz"
+        + (" with platform noise drawn per case" if spec.platform_noise else "")
+        + ": "
+        + "; ".join(split_text)
+        + ". "
+        f"CMA-ES (cma), seed {spec.seed}, budget {spec.budget} evaluations per search, sigma0 "
+        f"{spec.sigma0:g}, {spec.mode}. Objective weights {spec.weights.text()}, aggregated as "
+        f"{spec.aggregate.text()} (1 = Table 1 with expert-smooth on the same cases). "
+        + ("Do no harm: " + spec.harm.text() + ". " if spec.harm else "")
+        + (f"Smoothness penalty {spec.smoothness:g}. " if spec.smoothness else "")
+        + (
+            f"Early stopping after {spec.patience} generations without a better validation "
+            "objective. "
+            if spec.patience
+            else ""
         )
-        md += [f"Each term, {tuned_key} against {before_key}:", ""]
-        md += [*_verdicts(data["terms"], before_key, tuned_key), ""]
-    md += [
-        "A term not improved is one the search traded for the others at the weights above "
-        "(`--objective` sets them), or one these cases hardly measure: a random flight that "
-        "never stops leaves the UGV outside the settling band at the end, so its time cost "
-        "is about the run's duration whatever the gains.",
+        + f"The result is chosen on {result.selected_by}.",
+        "",
+        "## The searches",
+        "",
+        *_searches(acq),
+        "",
+        f"Kept: the table started from {acq.chosen_start}."
+        if spec.controller != "pid"
+        else "Kept: the tuned PID.",
         "",
     ]
+    for g in chk.groups:
+        left = f" (left out of training and validation: {', '.join(g.left_out)})" if (
+            g.left_out) else ""  # fmt: skip
+        md += [f"## {g.title.capitalize()}: {len(g.labels)} cases{left}", ""]
+        md += [*_group_table(g, chk.controllers), ""]
+    md += _targets(chk)
+    searches = (("pid", acq.pid), ("table", acq.from_reference), ("pid-table", acq.from_pid))
+    runs = {SEARCH_LABELS[k]: r for k, r in searches if r is not None}
     _plot_convergence(out / "convergence.png", runs)
-    md += ["## Convergence", "", "![convergence](convergence.png)", ""]
-    names = _plot_trajectories(out / "trajectories.png", start, result)
-    md += [
-        f"## Trajectories ({', '.join(names)}, seed 0)",
-        "",
-        "![trajectories](trajectories.png)",
-        "",
-    ]
+    md += ["## Learning curves", "", "![learning curves](convergence.png)", ""]
+    names = _plot_trajectories(out / "trajectories.png", start, acq)
+    md += [f"## Trajectories ({'; '.join(names)})", "", "![trajectories](trajectories.png)", ""]
+    heat = result_heatmap(start, acq)
+    _plot_gains(out / "gains.png", heat)
     rule_names = start.rule_names if spec.controller != "pid" else ("fixed",)
-    _plot_gains(out / "gains.png", result, rule_names)
-    md += ["## Gains, cell by cell", "", "![gains](gains.png)", "", *_gain_rows(result, rule_names)]
+    md += ["## The tuned table, gain by gain", "", "![gains](gains.png)", "",
+           *_gain_rows(result, rule_names)]  # fmt: skip
     if spec.mode == "gains+thresholds":
         d0, a0 = result.start_thresholds
         d1, a1 = result.thresholds
@@ -300,11 +315,18 @@ def write_report(
         "",
         "## Timing",
         "",
-        "| run | evaluations | generations x popsize | wall | optimiser's share | "
-        "candidates/s | robot-steps/s | stopped |",
+        "| search | evaluations (+ validated) | generations x popsize | wall | optimiser's "
+        "share | candidates/s | robot-steps/s | stopped |",
         "|---|---|---|---|---|---|---|---|",
     ]
     md += [_timing(label, r) for label, r in runs.items()]
     path = out / "README.md"
     path.write_text("\n".join(md) + "\n", encoding="utf-8")
     return path
+
+
+def _seeds_text(seeds: tuple[int, ...]) -> str:
+    s = list(seeds)
+    if len(s) > 2 and s == list(range(s[0], s[-1] + 1)):
+        return f"{s[0]}..{s[-1]}"
+    return ",".join(str(v) for v in s)
