@@ -23,12 +23,15 @@ import numpy as np
 
 import kb
 from app.tune.cluster import DaskEvaluator
+from app.tune.objective import Aggregate, Harm
 from app.tune.search import LocalEvaluator, Progress, TuneSpec, search_cases, tune
 from sim.engine import evaluate_gains
 from sim.scenarios import RunSpec
 
 TARGET_SCENARIOS = ("rear", "line", "circle", "lateral", "random")
 TARGET_RANDOM_SEEDS = 16  # rear, line, circle, lateral once + 16 random seeds = 20 cases
+VALIDATION = ("family:rear", "family:lateral", "family:random", "family:steps", "family:jumps")
+VALIDATION_SEEDS = (100, 101)  # 10 validation cases of 30 s
 
 
 def _load() -> str:
@@ -42,17 +45,28 @@ def _spec(budget: int, duration_s: float, seeds: int, popsize: int | None,
                     base=dataclasses.replace(RunSpec(), duration_s=duration_s))  # fmt: skip
 
 
-def target_case(scale: float, popsize: int | None, client: Any = None) -> dict[str, Any]:
+def target_case(scale: float, popsize: int | None, client: Any = None,
+                validated: bool = False) -> dict[str, Any]:  # fmt: skip
+    """The target case; `validated`: also the validation of `tune`'s default (each
+    generation's 3 best on 10 family flights of 30 s, do no harm, CVaR), no early stop."""
     table = kb.default_document().to_table()
     budget = max(4, round(3000 * scale))
     spec = _spec(budget, 30.0 * max(scale, 0.02), TARGET_RANDOM_SEEDS, popsize)
+    if validated:
+        spec = dataclasses.replace(
+            spec, validation=VALIDATION, validation_seeds=VALIDATION_SEEDS, harm=Harm(),
+            aggregate=Aggregate("cvar"), smoothness=0.1,
+        )  # fmt: skip
     factory: Any = LocalEvaluator if client is None else (lambda c: DaskEvaluator(client, c))
     r = tune(spec, table, evaluator_factory=factory)
+    where = "local"
+    if client is not None:
+        where = f"dask, {len(client.scheduler_info()['workers'])} workers"
     return {
-        "where": "local"
-        if client is None
-        else f"dask, {len(client.scheduler_info()['workers'])} workers",
+        "where": where + (", with validation" if validated else ""),
         "cases": len(r.labels),
+        "validation_cases": len(r.validation_labels),
+        "validated": r.validation_evaluations,
         "candidates": r.evaluations,
         "popsize": r.popsize,
         "robot_steps": r.robot_steps,
@@ -131,6 +145,8 @@ def main(argv: list[str] | None = None) -> int:
     out: dict[str, Any] = {"load_at_start": _load(), "cpus": os.cpu_count()}
     _warm()  # load the compiled kernel, so that no figure includes it
     out["target_local"] = target_case(args.scale, args.popsize)
+    out["target_validated"] = target_case(args.scale, args.popsize, validated=True)
+    out["validation_cost"] = out["target_validated"]["wall_s"] / out["target_local"]["wall_s"]
     client = cluster = None
     if not args.no_dask:
         from distributed import Client, LocalCluster
@@ -158,18 +174,21 @@ def main(argv: list[str] | None = None) -> int:
 
 def format_report(out: dict[str, Any]) -> str:
     lines = [f"cpus {out['cpus']}, load average at start {out['load_at_start']}"]
-    for key in ("target_local", "target_dask"):
+    for key in ("target_local", "target_validated", "target_dask"):
         t = out.get(key)
         if t is None:
             continue
+        val = (f" + {t['validated']} validated x {t['validation_cases']} cases"
+               if t["validation_cases"] else "")  # fmt: skip
         lines.append(
             f"target case, {t['where']}: {t['candidates']} candidates (popsize {t['popsize']}) x "
-            f"{t['cases']} cases, {t['robot_steps']:.3g} robot-steps in {t['wall_s']:.2f} s "
+            f"{t['cases']} cases{val}, {t['robot_steps']:.3g} robot-steps in {t['wall_s']:.2f} s "
             f"(optimiser and bookkeeping {t['optimiser_share'] * 100:.1f} %), "
             f"{t['candidates_per_s']:.0f} candidates/s, "
             f"{t['robot_steps_per_s']:.3g} robot-steps/s, "
             f"objective {t['objective']:.3f}; load {t['load']}"
         )
+    lines.append(f"with validation / without: {out['validation_cost']:.2f}x the wall time")
     lines.append("one generation (one evaluate_gains call):")
     lines.append(
         f"{'cases':>6} {'cands':>6} {'where':>15} {'wall s':>8} {'robot-steps/s':>14}  load"
