@@ -15,6 +15,7 @@ from app.tune.check import Group, bootstrap, check
 from app.tune.fair import acquire, pid_table
 from app.tune.objective import FLOORS, PAPER_TERMS, TERMS, Harm, case_scores, case_terms, score
 from app.tune.search import Candidate, LocalEvaluator, TuneSpec, _Search, split_cases, tune
+from sim.controllers import TRADITIONAL_GAINS
 from sim.engine import evaluate_gains, simulate
 from sim.scenarios import RunSpec, build_case
 from sim.target import resolve
@@ -133,6 +134,22 @@ def test_do_no_harm_refuses_a_candidate_that_breaks_a_limit_on_one_validation_ca
         s._validated([start, cand], np.stack([ref, terms]))
         assert s.chosen is (start if kept == "start" else cand)
         assert cand.feasible is (kept == "candidate") and start.feasible is True
+
+
+def test_the_acquisition_keeps_a_table_within_the_limits_over_a_better_one_beyond(plain_result):
+    from app.tune.fair import _key
+
+    harm = Harm(5.0, 1.5)
+    ref = validation_terms(SPEC, TABLE.gains)
+    start = pid_table(TABLE, TRADITIONAL_GAINS)  # the plain PID: beyond a limit from the start
+    r = tune(dataclasses.replace(SPEC, harm=harm, budget=30), TABLE, start=start)
+    # The result says how far beyond the limits it is, as the limits measure it here.
+    assert r.feasible is False and r.violation > 0
+    assert r.violation == pytest.approx(
+        harm.excess(validation_terms(SPEC, r.gains)[None], ref)[0].sum(), rel=1e-12)  # fmt: skip
+    inside = dataclasses.replace(r, violation=0.0, validation_objective=0.95)
+    beyond = dataclasses.replace(r, violation=0.3, validation_objective=0.80)
+    assert min((beyond, inside), key=_key) is inside
 
 
 def test_with_do_no_harm_the_result_keeps_every_limit_on_every_validation_case(plain_result):

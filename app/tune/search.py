@@ -799,7 +799,8 @@ class _Search:
             validation_terms=chosen.validation_terms,
             start_validation_objective=start.validation_objective,
             validation_objective=chosen.validation_objective, start_feasible=start.feasible,
-            feasible=chosen.feasible, selected_by="validation" if validating else "training",
+            feasible=chosen.feasible, violation=chosen.violation,
+            selected_by="validation" if validating else "training",
             validation_evaluations=validation_evaluations, training_choice=best_fit,
             curve=curve, start_label=self.start_label,
         )  # fmt: skip
