@@ -22,6 +22,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from app.access import require_instructor
 from app.api.deps import Store, quote_etag
 from app.errors import BODY_RESPONSES, COMMON_RESPONSES, ApiError, Problem
+from app.tune.fair import planned_robot_steps
 from app.tune.jobs import Busy, Job, TuneJobs
 from app.tune.objective import Aggregate, Harm, Weights
 from app.tune.report import REPORT_FILES
@@ -30,7 +31,6 @@ from app.tune.search import (
     MAX_SMOOTHNESS,
     MAX_VALIDATE_TOP,
     TuneSpec,
-    planned_robot_steps,
     split_cases,
 )
 from kb.store import NotFound, PreconditionFailed

@@ -428,9 +428,9 @@ class _Bar:
 
 def _base_spec(args: argparse.Namespace) -> Any:
     """The run options of the cases (duration, vehicle, noise...), as `run` reads them."""
-    from app.cli import CliError, _run_options
+    from app.flags import CliError, run_options
 
-    options = _run_options(args, scenario="rear", controller="expert-smooth", seed=0)
+    options = run_options(args, scenario="rear", controller="expert-smooth", seed=0)
     try:
         return options.to_run_spec()
     except ValueError as exc:
@@ -438,7 +438,7 @@ def _base_spec(args: argparse.Namespace) -> Any:
 
 
 def run_command(args: argparse.Namespace) -> int:
-    from app.cli import CliError
+    from app.flags import CliError
 
     spec = tune_spec(args, _base_spec(args), CliError)
     source = _open_source(args, CliError)
@@ -454,7 +454,7 @@ def run_command(args: argparse.Namespace) -> int:
 
 
 def _tune_from(args: argparse.Namespace, spec: TuneSpec, source: Source) -> int:
-    from app.cli import CliError
+    from app.flags import CliError
     from app.tune.search import split_cases
 
     if spec.controller == "pid" and not args.out and not args.report:

@@ -78,9 +78,8 @@ class Weights:
             if not math.isfinite(w) or w < 0.0:
                 raise ValueError(f"{name}: weight must be a finite number >= 0 (got {w!r})")
         total = sum(asdict(self).values())
-        if not math.isfinite(total):
-            raise ValueError(f"the weights' sum must be finite (got {total!r}): use smaller "
-                             "weights; only their ratios count")  # fmt: skip
+        if not math.isfinite(total):  # each finite, yet the score would be inf or nan
+            raise ValueError(f"the weights' sum must be finite (got {total!r})")
         if total <= 0.0:
             raise ValueError("at least one weight must be > 0")
 

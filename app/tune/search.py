@@ -50,7 +50,6 @@ __all__ = [
     "TuneResult",
     "TuneSpec",
     "default_popsize",
-    "planned_robot_steps",
     "search_cases",
     "split_cases",
     "tune",
@@ -302,30 +301,6 @@ def split_cases(spec: TuneSpec, split: str, table: RuleTable, controller: str,
 def default_popsize(n_parameters: int) -> int:
     """CMA-ES's default population for n parameters."""
     return 4 + int(3 * math.log(n_parameters))
-
-
-def planned_robot_steps(spec: TuneSpec, table: RuleTable, baseline: bool = False) -> float:
-    """An upper bound of an acquisition's work (app.tune.fair.acquire, then app.tune.check), in
-    robot-steps: each search's budget x the training cases' periods, plus the validated share
-    (validate_top of each generation) x the validation cases' periods, plus the check (four
-    controllers on every split, held-out cases included)."""
-    from app.tune.fair import searches_of
-
-    def periods(split: str) -> int:
-        cases, _ = split_cases(spec, split, table, "expert-smooth")
-        return sum(c.n_steps or 0 for c in cases)
-
-    tr, va, te = periods("train"), periods("validation"), periods("test")
-    total = 0.0
-    for name in searches_of(spec, baseline):
-        n = 6 if name == "pid" else table.gains.size + (
-            len(table.distance_thresholds_m) + len(table.angle_thresholds_rad)
-            if spec.mode == "gains+thresholds" else 0)  # fmt: skip
-        lam = max(min(spec.popsize or default_popsize(n), spec.budget), 2)
-        share = min(1.0, spec.validate_top / lam) if va else 0.0
-        total += spec.budget * (tr + share * va) + spec.validate_top * va
-    held_out = 0 if spec.test else 2 * (tr + va) + 5 * periods("train") // max(1, spec.seeds)
-    return total + 4 * (tr + va + te + held_out)
 
 
 class Evaluator(Protocol):
