@@ -24,6 +24,8 @@ from app.api.deps import draft_problems, json_object
 from app.errors import BODY_RESPONSES, COMMON_RESPONSES, ApiError
 from app.options import RunOptions
 from app.ratelimit import CHECK_RATE
+from app.sweep import DEFAULT_SCALES as SWEEP_SCALES
+from app.sweep import DEFAULT_SPEEDS as SWEEP_SPEEDS
 from kb.document import KnowledgeBaseDocument, default_document
 from kb.problems import problems
 from sim import params as P
@@ -41,8 +43,8 @@ MAX_SWEEP_PERIODS = 30_000_000
 DEFAULT_TRAJECTORY_POINTS = 800
 COMPARE_EXTRA = ("kb", "scenario_csv", "trajectory_points")
 SWEEP_EXTRA = ("kb", "scenario_csv", "scales", "speeds")
-DEFAULT_SCALES = [1, 2, 3, 4, 5, 6, 8]
-DEFAULT_SPEEDS = [0.4, 0.6, 0.8, 1.0]
+DEFAULT_SCALES = list(SWEEP_SCALES)  # the CLI's, defined once in app/sweep.py
+DEFAULT_SPEEDS = list(SWEEP_SPEEDS)
 
 
 def _options_schema(extra: dict[str, Any]) -> dict[str, Any]:
