@@ -34,12 +34,13 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from app.flights import resolve_scenario
 from app.tune.objective import MEAN, TERMS, Aggregate, Harm, Weights, case_terms, roughness, score
 from sim.controllers import TRADITIONAL_GAINS
 from sim.engine import Case, GainEvaluator, NoiseParams
 from sim.expert import RuleTable
 from sim.scenarios import RunSpec, build_case
-from sim.target import BUILTIN, FAMILY_PREFIX, is_named, resolve
+from sim.target import BUILTIN, FAMILY_PREFIX, is_named
 
 __all__ = [
     "MAX_BUDGET",
@@ -207,7 +208,7 @@ def _check_scenarios(names: tuple[str, ...], field_name: str, required: bool) ->
     if len(names) > len(BUILTIN) + 64:
         raise ValueError(f"{field_name}: at most {len(BUILTIN) + 64} scenarios")
     for s in names:
-        if not (is_named(s) or s.lower().endswith(".csv")):
+        if not (is_named(s) or s.lower().endswith((".csv", ".mcap"))):
             if s.startswith(FAMILY_PREFIX):
                 from sim.families import FAMILIES
 
@@ -217,7 +218,7 @@ def _check_scenarios(names: tuple[str, ...], field_name: str, required: bool) ->
                 )
             raise ValueError(
                 f"{field_name}: unknown scenario {s!r}: use {', '.join(BUILTIN)}, "
-                "family:NAME or a CSV file"
+                "family:NAME, a CSV file or a ROS 2 bag (.mcap)"
             )
     if len(set(names)) != len(names):
         raise ValueError(f"{field_name}: each scenario once")
@@ -283,7 +284,7 @@ def search_cases(
                           pid_gains=gains)  # fmt: skip
             if spec.platform_noise:
                 run = replace(run, noise=_platform(name, s, spec.base.noise))
-            cases.append(build_case(run, table, resolve(name, s)))
+            cases.append(build_case(run, table, resolve_scenario(name, s)))
             labels.append((name, s))
     return cases, labels
 
