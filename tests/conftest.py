@@ -1,8 +1,19 @@
-"""The suite's hypothesis profiles, chosen by HYPOTHESIS_PROFILE (default "dev").
+"""What every test shares: the hypothesis profiles, the slow marks of whole modules, and the
+Host names the in-process apps serve.
 
-"ci" (what .ci/run selects) is derandomised: the examples are derived from each test's
-source, so two runs of the same commit try the same inputs and a failure in CI is the same
-failure on a laptop. "dev" draws new examples each run (more of the input space over time)."""
+The hypothesis profile is chosen by HYPOTHESIS_PROFILE (default "dev"). "ci" (what .ci/run
+selects) is derandomised: the examples are derived from each test's source, so two runs of
+the same commit try the same inputs and a failure in CI is the same failure on a laptop.
+"dev" draws new examples each run (more of the input space over time).
+
+Starlette's TestClient sends `Host: testserver`, which the Host check (app.middleware.HostCheck)
+refuses by default on a server bound to loopback: the apps the tests build in this process
+serve that name too. Servers started as processes (tests/library_support.ServerProcess) get
+no EXPERTPID_* variable from here and run with the real defaults; the tests of the Host rule
+itself pass `allowed_hosts` explicitly. Likewise a TestClient keeps the client cookie, so
+each in-process app's test is one client making many sessions and runs: the per-client
+session and run quotas are set out of their way here (not the one tuning job, which
+tests/test_tune_api.py checks); tests/test_clients.py checks them against real servers."""
 
 from __future__ import annotations
 
@@ -10,6 +21,14 @@ import os
 
 import pytest
 from hypothesis import HealthCheck, settings
+
+TEST_HOSTS = "testserver,localhost,127.0.0.1,[::1]"
+os.environ.setdefault("EXPERTPID_ALLOWED_HOSTS", TEST_HOSTS)
+for _name, _value in (
+    ("EXPERTPID_CLIENT_MAX_SESSIONS", "10000"),
+    ("EXPERTPID_CLIENT_CHECK_BURST", "1000000"),
+):
+    os.environ.setdefault(_name, _value)
 
 PROFILE_ENV = "HYPOTHESIS_PROFILE"
 

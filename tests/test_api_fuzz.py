@@ -23,25 +23,29 @@ MAX_EXAMPLES = int(os.environ.get("EXPERTPID_FUZZ_EXAMPLES", "40"))
 DERANDOMIZE = os.environ.get("EXPERTPID_FUZZ_RANDOM") != "1"
 
 _tmp = tempfile.TemporaryDirectory(prefix="expertpid-fuzz-")
-# The fuzzer is one address sending thousands of requests: the per-address rates (tested in
-# test_limits.py) are set out of its way.
+# The fuzzer is one client sending thousands of requests: the per-client and per-address
+# rates and quotas (tested in test_limits.py and test_clients.py) are set out of its way.
 app = create_app(
     Settings(
         db_url=f"sqlite:///{Path(_tmp.name) / 'fuzz.db'}",
         session_burst=1_000_000,
         check_burst=1_000_000,
+        client_check_burst=1_000_000,
+        client_max_sessions=10_000,
+        address_max_sessions=10_000,
     )
 )
 # A request the schema allows may still be refused for reasons JSON Schema cannot state: the
 # knowledge base's cross-field rules (thresholds ascending, table shape = thresholds, smoothing
-# bands that fit), a stale If-Match (412) or one missing (428), an id that does not exist.
+# bands that fit), a stale If-Match (412) or one missing (428), an id that does not exist,
+# a second tuning job of one client while its first runs (429: one at a time, by design).
 # Those statuses count as an acceptable answer to schema-valid data; everything else
 # (400, 405, 413, 415, any 5xx) does not.
 config = SchemathesisConfig.from_dict(
     {
         "checks": {
             "positive_data_acceptance": {
-                "expected-statuses": ["2xx", "404", "409", "412", "422", "428"]
+                "expected-statuses": ["2xx", "404", "409", "412", "422", "428", "429"]
             }
         }
     }

@@ -3,24 +3,26 @@
 pushes each change of it), `DELETE /api/tune/{id}` (or `POST
 .../cancel`) cancels it, keeping the best found so far, `GET /api/tune/{id}/report` is its
 report (Markdown; the plots under `.../report/{name}.png`), `GET /api/tune/{id}/document` the
-tuned document as a file (also when the library would not take it: "done, not stored").
-The search runs in a worker thread (app.tune.jobs); one job at a time per client address,
+tuned document as a file (stored or not). The search runs in a worker thread
+(app.tune.jobs); EXPERTPID_CLIENT_MAX_TUNE_JOBS at a time per client (app.clients),
 EXPERTPID_TUNE_MAX_JOBS at once."""
 
 from __future__ import annotations
 
 import asyncio
 import dataclasses
+import json
 import math
 from typing import Annotated, Any, Literal
 
 from anyio import to_thread
-from fastapi import APIRouter, Request, Response, WebSocket, WebSocketDisconnect
+from fastapi import APIRouter, Depends, Request, Response, WebSocket, WebSocketDisconnect
 from fastapi.responses import FileResponse, PlainTextResponse
 from pydantic import BaseModel, ConfigDict, Field
 
 from app.access import require_instructor
 from app.api.deps import Store, quote_etag
+from app.clients import Claim, client_key, tune_quota
 from app.errors import BODY_RESPONSES, COMMON_RESPONSES, ApiError, Problem
 from app.tune.fair import planned_robot_steps
 from app.tune.jobs import Busy, Job, TuneJobs
@@ -33,7 +35,7 @@ from app.tune.search import (
     TuneSpec,
     split_cases,
 )
-from kb.store import NotFound, PreconditionFailed
+from kb.store import NotFound, PreconditionFailed, StoreUnavailable, VersionConflict
 from sim.families import FAMILIES
 from sim.scenarios import RunSpec
 from sim.target import BUILTIN, FAMILY_PREFIX
@@ -45,8 +47,11 @@ JOB_NOT_FOUND: dict[int | str, dict[str, Any]] = {
 START_RESPONSES: dict[int | str, dict[str, Any]] = {
     **JOB_NOT_FOUND,
     **BODY_RESPONSES,
-    409: {"model": Problem, "description": "This client's previous job is still running"},
-    429: {"model": Problem, "description": "The server runs as many jobs as it may at once"},
+    429: {
+        "model": Problem,
+        "description": "This client (or its address) runs its share of jobs, or the server "
+        "as many as it may at once (Retry-After)",
+    },
 }
 
 Weight = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
@@ -192,9 +197,21 @@ def _searches(acq: Any) -> dict[str, Any]:
     return out
 
 
-def _summary(acq: Any, doc: Any, stored: Any, extra: dict[str, Any]) -> dict[str, Any]:
+def _summary(acq: Any, doc: Any, stored: Any, not_stored: str | None, job_id: str,
+             extra: dict[str, Any]) -> dict[str, Any]:  # fmt: skip
+    """The job's result; `outcome` says in words whether the document was stored, and the
+    document stays downloadable (`GET /api/tune/{id}/document`) whatever happened."""
     result = acq.chosen
+    if stored is not None:
+        outcome = f"done, stored as version {stored.version} of {stored.id!r}"
+    elif not_stored is not None:
+        outcome = f"done, not stored: {not_stored}"
+    else:
+        outcome = "done"
     return {
+        "outcome": outcome,
+        "not_stored": not_stored,
+        "document_url": f"/api/tune/{job_id}/document",
         "objective_before": _finite(result.start_objective),
         "objective_after": _finite(result.objective),
         "validation_objective_before": _finite(result.start_validation_objective),
@@ -221,25 +238,10 @@ def _summary(acq: Any, doc: Any, stored: Any, extra: dict[str, Any]) -> dict[str
     }
 
 
-def _store(store: Any, body: TuneRequest, stored: Any, doc: Any) -> tuple[Any, dict[str, Any]]:
-    """The result as a new version, if nobody wrote one meanwhile; else kept in the job
-    ("done, not stored: conflict")."""
-    try:
-        saved = store.update(body.kb, lambda _c: doc, frozenset({stored.etag}), "replace")
-    except PreconditionFailed:
-        why = (f"conflict: {body.kb} was changed while tuning (version {stored.version} was "
-               "read at the start); the tuned document is in result.document and at "
-               "document")  # fmt: skip
-        return None, {"store": {"status": "conflict", "message": why}}
-    except NotFound:
-        why = f"gone: {body.kb} was deleted while tuning; the tuned document is in the result"
-        return None, {"store": {"status": "gone", "message": why}}
-    return saved, {"store": {"status": "stored", "message": None}}
-
-
 @router.post("", status_code=202, summary="start a tuning job", responses=START_RESPONSES)
 async def start_tune(body: TuneRequest, request: Request, response: Response,
-                     store: Store) -> dict[str, Any]:  # fmt: skip
+                     store: Store,
+                     claim: Annotated[Claim, Depends(tune_quota)]) -> dict[str, Any]:  # fmt: skip
     settings = request.app.state.settings
     if body.store:  # a write to the shared library: the instructor's, when a token is set
         require_instructor(request)
@@ -273,13 +275,17 @@ async def start_tune(body: TuneRequest, request: Request, response: Response,
         result = acq.chosen
         doc = tuned_document(stored.document, result, label, acquisition_summary(acq))
         job.document = doc
-        extra: dict[str, Any] = {"store": None, "heatmap": result_heatmap(table, acq)}
-        saved = None
+        extra: dict[str, Any] = {"heatmap": result_heatmap(table, acq)}
+        saved, not_stored = None, None
         if body.store and not job.cancel.is_set():
-            saved, store_info = _store(store, body, stored, doc)
-            extra.update(store_info)
-            if saved is None:
-                job.note = f"done, not stored: {store_info['store']['message']}"
+            try:
+                saved = store.update(body.kb, lambda _c: doc, frozenset({stored.etag}), "replace")
+            except (PreconditionFailed, VersionConflict, NotFound) as exc:
+                not_stored = f"conflict: {exc}"  # changed (or deleted) while the job ran
+            except StoreUnavailable as exc:
+                not_stored = f"the database did not answer: {exc}"
+            if not_stored is not None:
+                job.note = f"done, not stored: {not_stored}"
         chk = None
         if not job.cancel.is_set():
             tuned = None if spec.controller == "pid" else tuned_table(table, result)
@@ -290,15 +296,15 @@ async def start_tune(body: TuneRequest, request: Request, response: Response,
             from app.tune.report import write_report
 
             write_report(job.report_dir, stored.document, acq, chk)
-        return result, _summary(acq, doc, saved, extra)
+        return result, _summary(acq, doc, saved, not_stored, job.id, extra)
 
-    client = request.client.host if request.client else "unknown"
     try:
-        job = get_jobs(request).start(client, spec.budget, work, body.report)
+        job = get_jobs(request).start(client_key(request), spec.budget, work, body.report)
     except Busy as exc:
         status = 409 if exc.per_client else 429
         raise ApiError(status, [f"(request): {exc.reason}"], headers={"Retry-After": "5"}) from None
-    response.headers["Location"] = f"/api/tune/{job.id}"
+    claim.hold(job.id)
+    response.headers["Location"] = f"{request.scope.get('root_path', '')}/api/tune/{job.id}"
     return job.snapshot()
 
 
@@ -339,6 +345,32 @@ async def cancel_tune(job_id: str, request: Request) -> dict[str, Any]:
 
 
 @router.get(
+    "/{job_id}/document",
+    summary="the tuned knowledge-base document, as a file (stored or not)",
+    responses={
+        **JOB_NOT_FOUND,
+        409: {"model": Problem, "description": "No result yet"},
+        200: {"content": {"application/json": {}}},
+    },
+)
+async def get_document(job_id: str, request: Request) -> Response:
+    """The document the job tuned, as `GET /api/kbs/{id}/export` gives a stored one (and
+    `POST /api/kbs/import` or `expertpid run --kb` take it): also when storing it met a
+    conflict, or the job was cancelled (its best so far)."""
+    job = _job(request, job_id)
+    if job.result is None:
+        raise ApiError(
+            409, [f"document: the job is {job.state}; its document comes with its result"]
+        )
+    text = json.dumps(job.result["document"], ensure_ascii=False, indent=2)
+    return Response(
+        text,
+        media_type="application/json",
+        headers={"Content-Disposition": f'attachment; filename="tuned-{job_id}.json"'},
+    )
+
+
+@router.get(
     "/{job_id}/report",
     summary="the job's report (Markdown)",
     responses={
@@ -370,23 +402,6 @@ async def get_report_file(job_id: str, name: str, request: Request) -> Response:
     if name not in REPORT_FILES or job.report_dir is None or job.state != "done":
         raise ApiError(404, [f"name: no {name!r} in this job's report"])
     return FileResponse(job.report_dir / name, media_type="image/png")
-
-
-@router.get(
-    "/{job_id}/document",
-    summary="the tuned knowledge base as a file (also when it was not stored)",
-    responses={**JOB_NOT_FOUND, 409: {"model": Problem, "description": "Not done yet"}},
-)
-async def get_document(job_id: str, request: Request) -> Response:
-    job = _job(request, job_id)
-    if job.document is None:
-        raise ApiError(409, [f"document: the job is {job.state}; its document comes when it "
-                             "has a result"])  # fmt: skip
-    from kb.document import dump_document
-
-    text = dump_document(job.document)
-    return Response(text, media_type="application/json", headers={
-        "Content-Disposition": f'attachment; filename="tuned-{job.id}.json"'})  # fmt: skip
 
 
 EVENT_POLL_S = 0.1
