@@ -72,7 +72,9 @@ class RunOptions(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
-    scenario: str = _opt("scenario", metavar="NAME|FILE.csv", min_length=1, max_length=4096)
+    scenario: str = _opt(
+        "scenario", metavar="NAME|family:NAME|FILE.csv", min_length=1, max_length=4096
+    )
     controller: str = _opt("controller", "controller")
     seed: int = _opt("seed", metavar="N", strict=True)
     duration_s: Number | None = _opt("duration_s", metavar="S")

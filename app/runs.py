@@ -28,7 +28,7 @@ from sim.engine import Batch, Case
 from sim.expert import RuleTable
 from sim.params import ParameterError
 from sim.scenarios import build_case
-from sim.target import BUILTIN, TargetSpec, parse_trajectory_csv, resolve
+from sim.target import BUILTIN, TargetSpec, is_named, parse_trajectory_csv, resolve
 
 __all__ = [
     "MAX_CSV_FILE_BYTES",
@@ -59,24 +59,25 @@ TRACE_CHUNK = 2000
 
 
 def file_target(scenario: str, seed: int, topic: str | None = None) -> TargetSpec:
-    """A built-in scenario, or a recorded flight read from a file (a regular file within
-    MAX_CSV_FILE_BYTES): a UTF-8 CSV parsed by sim.target, or a ROS 2 bag's `topic` read by
-    app.flights; ScenarioError naming the file."""
+    """A built-in scenario or a family's flight (family:NAME), or a recorded flight read from
+    a file (a regular file within MAX_CSV_FILE_BYTES): a UTF-8 CSV parsed by sim.target, or a
+    ROS 2 bag's `topic` read by app.flights; ScenarioError naming the file."""
     return resolve_scenario(scenario, seed, topic)
 
 
 def text_target(options: RunOptions, csv_text: str | None) -> TargetSpec:
-    """A built-in scenario, or a recorded trajectory sent as text (named as the options'
-    scenario when that ends in .csv); ParameterError for a scenario that is neither."""
+    """A built-in scenario or a family's flight (family:NAME), or a recorded trajectory sent
+    as text (named as the options' scenario when that ends in .csv); ParameterError for a
+    scenario that is neither."""
     if csv_text is not None:
         name = options.scenario if options.scenario.endswith(".csv") else "upload.csv"
         return parse_trajectory_csv(csv_text.replace("\r\n", "\n"), name)
-    if options.scenario in BUILTIN:
+    if is_named(options.scenario):
         return resolve(options.scenario, options.seed)
     raise ParameterError(
         "scenario",
-        f"{options.scenario[:64]!r} is not a built-in scenario ({', '.join(BUILTIN)}); send a "
-        "recording's text as scenario_csv",
+        f"{options.scenario[:64]!r} is not a built-in scenario ({', '.join(BUILTIN)}) or "
+        "family:NAME; send a recording's text as scenario_csv",
     )
 
 

@@ -138,8 +138,9 @@ SCENARIO = _p(
     "scenario",
     "",
     "rear",
-    "rear, random, line, circle, lateral, or a CSV "
-    "trajectory with the header t,x,y[,z] in seconds and metres",
+    "rear, random, line, circle, lateral, family:NAME (a generated flight, picked by the seed; "
+    "`expertpid scenarios` lists them), or a CSV trajectory with the header t,x,y[,z] in "
+    "seconds and metres",
     kind="text",
 )
 CONTROLLER = _p(

@@ -307,6 +307,8 @@ def test_the_openapi_schema_lists_the_whole_api_with_examples(client: TestClient
         ("GET", "/api/sessions/{session_id}/log.mcap"),
         ("GET", "/api/live/stats"),
         ("GET", "/viser/{session_id}/"),
+        ("GET", "/viser/{session_id}/watch/"),
+        ("GET", "/api/whoami"),
         ("POST", "/api/compare"),
         ("POST", "/api/sweep"),
         ("POST", "/api/smoothing"),
@@ -315,6 +317,7 @@ def test_the_openapi_schema_lists_the_whole_api_with_examples(client: TestClient
         ("DELETE", "/api/tune/{job_id}"),
         ("POST", "/api/tune/{job_id}/cancel"),
         ("GET", "/api/tune/{job_id}/report"),
+        ("GET", "/api/tune/{job_id}/document"),
         ("GET", "/api/tune/{job_id}/report/{name}"),
     }
     put = spec["paths"]["/api/kbs/{kb_id}"]["put"]

@@ -15,7 +15,7 @@ from kb.compiled import KnowledgeBase, content_hash
 from sim.engine import Case
 from sim.params import ParameterError
 from sim.scenarios import build_case
-from sim.target import BUILTIN, ScenarioError, TargetSpec, hold, resolve
+from sim.target import BUILTIN, ScenarioError, TargetSpec, hold, is_named, resolve
 
 
 class BadSetting(ValueError):
@@ -52,12 +52,13 @@ def build_live_case(settings: LiveSettings, dt_s: float) -> Case:
     uploaded = settings.uploaded
     if uploaded is not None and opts.scenario == uploaded.name:
         target = uploaded
-    elif opts.scenario in BUILTIN:
+    elif is_named(opts.scenario):
         target = resolve(opts.scenario, opts.seed)
     else:
         raise BadSetting(
             [
-                f"scenario: {opts.scenario!r} is not one of {', '.join(BUILTIN)}; a CSV "
+                f"scenario: {opts.scenario!r} is not one of {', '.join(BUILTIN)} or "
+                "family:NAME; a CSV "
                 "trajectory is uploaded with PUT /api/sessions/{id}/scenario"
             ]
         )
