@@ -139,13 +139,13 @@ def guarded_server(factory: list[ServerProcess], tmp_path: Path, **env: str) -> 
 
 STALLS = {
     "sends nothing": (b"", b""),
-    "half its headers": (b"GET /api/health HTTP/1.1\r\nHost: x\r\n", b"408"),
+    "half its headers": (b"GET /api/health HTTP/1.1\r\nHost: 127.0.0.1\r\n", b"408"),
     "a body it never sends": (
-        b"POST /api/kbs HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+        b"POST /api/kbs HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
         b'Content-Length: 1000\r\n\r\n{"name":',
         b"408",
     ),
-    "idles after a response": (b"GET /api/health HTTP/1.1\r\nHost: x\r\n\r\n", b"200"),
+    "idles after a response": (b"GET /api/health HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n", b"200"),
 }
 
 
@@ -215,11 +215,11 @@ def test_when_every_connection_is_busy_a_new_one_gets_503(
     busy = []
     for _ in range(40):  # each announces a body and sends it slowly: busy, not idle
         s = connect(server)
-        s.sendall(b"POST /api/kbs HTTP/1.1\r\nHost: x\r\nContent-Length: 100\r\n\r\n{")
+        s.sendall(b"POST /api/kbs HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Length: 100\r\n\r\n{")
         busy.append(s)
     time.sleep(0.5)
     refused = connect(server)
-    refused.sendall(b"GET /api/health HTTP/1.1\r\nHost: x\r\n\r\n")
+    refused.sendall(b"GET /api/health HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
     data, _ = read_until_closed(refused, timeout_s=10)
     assert data.startswith(b"HTTP/1.1 503"), data[:80]
     for s in busy:  # the body deadline frees them
@@ -236,9 +236,13 @@ def test_the_connection_bound_stays_below_the_open_file_limit(
 ) -> None:
     import resource
 
-    from app.server import FILES_IN_RESERVE, connection_bound
+    from app.server import FILES_IN_RESERVE, connection_bounds
     from app.settings import Settings
 
     monkeypatch.setattr(resource, "getrlimit", lambda _which: (1024, 4096))
-    assert connection_bound(Settings(max_connections=5000)) == 1024 - FILES_IN_RESERVE
-    assert connection_bound(Settings(max_connections=100)) == 100
+    # Above the limit, HTTP connections and websockets share what the files allow, in the
+    # proportion of their settings (5000:1000 of 1024 - 64 files: 800 and 160).
+    http, ws = connection_bounds(Settings(max_connections=5000, max_websockets=1000))
+    assert http + ws == 1024 - FILES_IN_RESERVE
+    assert (http, ws) == (5000 * 960 // 6000, 960 - 5000 * 960 // 6000)
+    assert connection_bounds(Settings(max_connections=100, max_websockets=50)) == (100, 50)

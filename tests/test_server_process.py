@@ -68,7 +68,7 @@ def test_round_trip_through_a_real_server(
             content=json.dumps(table1()).replace("0.18", "NaN"),
             headers={"content-type": "application/json"},
         )
-        assert bad.status_code == 422 and "Input should be a finite number" in bad.text
+        assert bad.status_code == 422 and "must be a finite number" in bad.text
     server.stop()
 
 

@@ -25,51 +25,71 @@ def test_the_watch_connection_cannot_start_pause_or_reset(tmp_path: Path) -> Non
         assert page.status_code == 200 and page.content == http.get(s["viewer_url"]).content
         assert "frame-ancestors 'self'" in page.headers["content-security-policy"]
         session = srv.manager.sessions[sid]
-        view = session.view
-        assert view is not None
+        assert session.view is not None
+        view = session.view.view  # the scene view its feeder draws
         watch = WireClient(f"{srv.ws_url}/viser/{sid}/watch")
         student = WireClient(f"{srv.ws_url}/viser/{sid}")
         try:
             wait_until(lambda: len(view._server.get_clients()) == 2, "both viewers to count")
 
-            def click(client: WireClient, label: str, value: object = True) -> None:
-                send_message(
-                    client.ws, msgs.GuiUpdateMessage(_gui_uuid(client, label), {"value": value})
-                )
-
             def everything_from_the_watch() -> None:
-                for label in ("Start", "Pause", "Reset"):
-                    click(watch, label)
-                click(watch, "Speed (x real time)", 7.0)
+                # The panel's own controls (the session's Start, Pause and Reset are on the
+                # page's bar, not in the view), a drag of the UAV, and a CSV upload sent to an
+                # input of the view: none of it may pass the watch's proxy.
+                send_message(
+                    watch.ws, msgs.GuiUpdateMessage(_gui_uuid(watch, "Fit"), {"value": True})
+                )
                 send_message(watch.ws, msgs.TransformControlsDragStartMessage(name="/uav"))
                 send_message(watch.ws, msgs.TransformControlsUpdateMessage(
                     name="/uav", wxyz=(1.0, 0.0, 0.0, 0.0), position=(5.0, 5.0, 1.0)))  # fmt: skip
-                uuid = _gui_uuid(watch, "Scenario from CSV")
+                uuid = _gui_uuid(watch, "Fit")
                 content = b"t,x,y\n0,0,0\n1,1,0\n"
                 send_message(watch.ws, msgs.FileTransferStartUpload(
                     source_component_uuid=uuid, transfer_uuid="w1", filename="w.csv",
                     mime_type="text/csv", part_count=1, size_bytes=len(content)))  # fmt: skip
                 send_message(watch.ws, msgs.FileTransferPart(uuid, "w1", 0, content))
 
-            # Paused: the watch's Start does not start it; the student's Start, after it, does.
+            def fence(x: float) -> None:
+                """A camera message after the watch's others, on the same socket (the one kind
+                the watch may send): once the server has its position, it has read the rest."""
+                send_message(watch.ws, msgs.ViewerCameraMessage(
+                    wxyz=(1.0, 0.0, 0.0, 0.0), position=(x, 0.0, 9.0), fov=1.0, near=0.01,
+                    far=100.0, image_height=480, image_width=640, look_at=(0.0, 0.0, 0.0),
+                    up_direction=(0.0, 0.0, 1.0)))  # fmt: skip
+                wait_until(lambda: any(abs(c.camera.position[0] - x) < 1e-9 for c in
+                                       view._server.get_clients().values()),
+                           "the watch's camera")  # fmt: skip
+
+            def state() -> dict:
+                return dict(http.get(f"/api/sessions/{sid}").json())
+
+            # Paused: nothing from the watch starts it or moves the UAV.
             everything_from_the_watch()
-            click(student, "Start")
-            wait_until(lambda: session.state == "running", "the student's Start")
-            t_running = http.get(f"/api/sessions/{sid}").json()["state"]
-            # Running: the watch's Pause and Reset do not pause or reset it.
-            wait_until(lambda: session.held is None and http.get(f"/api/sessions/{sid}").json()
-                       ["t"] > 0.5, "the run to advance")  # fmt: skip
-            before = http.get(f"/api/sessions/{sid}").json()
+            fence(11.0)
+            assert state()["state"] == "paused" and state()["t"] == 0.0
+            assert srv.manager.sessions[sid].settings.held is None  # the watch's drag refused
+            assert http.post(f"/api/sessions/{sid}/start").status_code in (200, 202)
+            wait_until(lambda: state()["state"] == "running" and state()["t"] > 0.5,
+                       "the run to advance")  # fmt: skip
+            before = state()
             everything_from_the_watch()
-            click(student, "Speed (x real time)", 2.0)  # a marker sent after the watch's
-            wait_until(lambda: session.real_time_factor == 2.0, "the student's speed")
-            after = http.get(f"/api/sessions/{sid}").json()
-            assert after["state"] == "running" == t_running
+            fence(12.0)
+            assert srv.manager.sessions[sid].settings.held is None
+            # A marker sent after the watch's messages, on the student's connection: a drag
+            # that does pass, so the watch's were read and refused, not merely late.
+            send_message(student.ws, msgs.TransformControlsDragStartMessage(name="/uav"))
+            send_message(student.ws, msgs.TransformControlsUpdateMessage(
+                name="/uav", wxyz=(1.0, 0.0, 0.0, 0.0), position=(-2.0, 1.5, 1.0)))  # fmt: skip
+            wait_until(lambda: srv.manager.sessions[sid].settings.held is not None,
+                       "the student's drag")  # fmt: skip
+            held = srv.manager.sessions[sid].settings.held
+            assert held is not None and abs(held[0] + 2.0) < 1e-6 and abs(held[1] - 1.5) < 1e-6
+            after = state()
+            assert after["state"] == "running"
             assert after["t"] >= before["t"]  # not reset to 0
-            assert session.held is None  # no drag got through
-            assert session.options.scenario == "circle"  # no upload got through
+            assert srv.manager.sessions[sid].settings.uploaded is None  # no upload got through
+            assert srv.manager.sessions[sid].settings.options.scenario == "circle"
             # The watch sees the run: frames reach it as they reach the student's view.
-            wait_until(lambda: view.lit_rule is not None, "frames to reach the view")
             watch.wait_for(lambda m: m["type"] == "SetPositionMessage" and m["name"] == "/ugv")
         finally:
             watch.close()
