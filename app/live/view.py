@@ -62,8 +62,10 @@ FRAME_MIN_DISTANCE_M = 5.0
 """The camera comes no closer than this to the framed point."""
 FRAME_FILL = 0.7
 """The framed sphere spans this share of the frame's narrower side."""
-CAMERA_PERIOD_S = 0.05
-"""A following camera is moved at most this often (wall clock)."""
+CAMERA_PERIOD_S = 0.2
+"""A following camera is moved at most this often (wall clock). 5 Hz keeps the robots framed
+(the low-pass glides between moves) for a quarter of what moving it at 20 Hz cost: three camera
+messages per browser per move, two-thirds of a view's drawing time under py-spy at 20 Hz."""
 CAMERA_SMOOTHING_S = 0.35
 """Time constant of the following camera's low-pass (wall clock): it glides, never jumps."""
 DEFAULT_FOV_RAD = math.radians(50.0)
