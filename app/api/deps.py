@@ -277,3 +277,23 @@ def stored_kb(
 def draft_kb(data: Any) -> KnowledgeBase:
     """A draft document (a parsed body), validated as POST /api/kbs does it, compiled."""
     return compile_document(document_from_data(data, None, "body"))
+
+
+def body_schema(model: type[BaseModel]) -> dict[str, Any]:
+    """The JSON schema of a body that a route parses itself (in a worker thread), for its
+    `openapi_extra`: pydantic's schema with its `$defs` written in place, since a `#/$defs/...`
+    reference would point at the root of the OpenAPI document, where there is none."""
+    schema = model.model_json_schema()
+    defs = schema.pop("$defs", {})
+
+    def inline(node: Any) -> Any:
+        if isinstance(node, dict):
+            ref = node.get("$ref")
+            if isinstance(ref, str) and ref.startswith("#/$defs/"):
+                return inline(defs[ref.removeprefix("#/$defs/")])
+            return {k: inline(v) for k, v in node.items()}
+        if isinstance(node, list):
+            return [inline(v) for v in node]
+        return node
+
+    return dict(inline(schema))

@@ -10,7 +10,7 @@ from fastapi import APIRouter, Path, Request, Response
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from app.access import INSTRUCTOR_RESPONSES, InstructorOnly
-from app.api.deps import Id, json_object, off_the_loop, strict_document, validated
+from app.api.deps import Id, body_schema, json_object, off_the_loop, strict_document, validated
 from app.errors import BODY_RESPONSES, COMMON_RESPONSES, ApiError, Problem
 from app.exercises import Exercise, ResultsBook, check, forbidden_changes
 from app.live.sessions import SessionManager, UnknownSession
@@ -107,7 +107,7 @@ async def get_exercise(exercise_id: ExerciseId, request: Request) -> dict[str, A
             "required": True,
             "content": {
                 "application/json": {
-                    "schema": CheckRequest.model_json_schema(),
+                    "schema": body_schema(CheckRequest),
                     "example": {"session_id": "Zk3...", "student": "Ada"},
                 }
             },

@@ -24,6 +24,7 @@ from app.access import INSTRUCTOR_RESPONSES, InstructorOnly
 from app.api.deps import (
     Id,
     VersionNumber,
+    body_schema,
     draft_kb,
     json_object,
     off_the_loop,
@@ -449,7 +450,7 @@ KB_BODY: dict[str, Any] = {
         "application/json": {
             "schema": {
                 "oneOf": [
-                    KnowledgeBaseRef.model_json_schema(),
+                    body_schema(KnowledgeBaseRef),
                     {"$ref": "#/components/schemas/KnowledgeBaseDocument"},
                 ]
             }

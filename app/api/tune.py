@@ -21,7 +21,7 @@ from fastapi.responses import FileResponse, PlainTextResponse
 from pydantic import BaseModel, ConfigDict, Field
 
 from app.access import require_instructor
-from app.api.deps import Store, json_object, off_the_loop, quote_etag, validated
+from app.api.deps import Store, body_schema, json_object, off_the_loop, quote_etag, validated
 from app.clients import Claim, client_key, tune_quota
 from app.errors import BODY_RESPONSES, COMMON_RESPONSES, ApiError, Problem
 from app.tune.fair import planned_robot_steps
@@ -246,7 +246,7 @@ def _summary(acq: Any, doc: Any, stored: Any, not_stored: str | None, job_id: st
     openapi_extra={
         "requestBody": {
             "required": True,
-            "content": {"application/json": {"schema": TuneRequest.model_json_schema()}},
+            "content": {"application/json": {"schema": body_schema(TuneRequest)}},
         }
     },
 )
