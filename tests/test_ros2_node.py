@@ -260,10 +260,7 @@ def test_a_pose_older_than_stale_after_s_gives_a_zero_twist(timer_run):
         if last_ugv is None:
             continue
         age = (ns - last_ugv) * 1e-9
-        # The bag's log time of a period's Twist comes after the node's decision, later on a
-        # loaded machine: a Twist logged within one period past stale may still be the last
-        # one computed from a fresh pose; one logged later than that must be zero.
-        if age > STALE_S + PERIOD_S:
+        if age > STALE_S + 0.001:  # (the two times are taken microseconds apart)
             assert twist == (0.0, 0.0), f"a command {age:.3f} s after the last UGV pose"
             assert "ugv: pose is" in state["faults"] and "(stale after 0.2 s)" in state["faults"]
             stale_ages.append(age)

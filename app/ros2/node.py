@@ -185,18 +185,23 @@ class TrackerNode:
     def _now_ns(self) -> int:
         return int(self.node.get_clock().now().nanoseconds)
 
-    def _sample(self, msg: Any) -> PoseSample:
+    def _sample(self, msg: Any) -> tuple[PoseSample, int]:
+        """The pose and its log time [ns], read at the instant it is taken as arrived, so that
+        a recording's ages are the ages the staleness rule saw."""
         x, y, z, yaw = pose_of(msg)
-        return PoseSample(x, y, yaw, z, stamp_ns(msg), time.monotonic())
+        log_ns = self._now_ns()
+        return PoseSample(x, y, yaw, z, stamp_ns(msg), time.monotonic()), log_ns
 
-    def _record_pose(self, which: str, p: PoseSample, frame_id: str = "world") -> None:
+    def _record_pose(self, which: str, p: PoseSample, frame_id: str = "world",
+                     log_ns: int | None = None) -> None:  # fmt: skip
         if self.recorder is not None:
-            self.recorder.pose(self.topics[which], self._now_ns(), p.x, p.y, p.z, p.yaw,
+            ns = self._now_ns() if log_ns is None else log_ns
+            self.recorder.pose(self.topics[which], ns, p.x, p.y, p.z, p.yaw,
                                frame_id, p.stamp_ns)  # fmt: skip
 
     def _on_ugv(self, msg: Any) -> None:
-        p = self._sample(msg)
-        self._record_pose("ugv", p, msg.header.frame_id)
+        p, log_ns = self._sample(msg)
+        self._record_pose("ugv", p, msg.header.frame_id, log_ns)
         self.supervisor.ugv = p
         if self.lockstep is not None:
             self._apply_swap()
@@ -204,8 +209,8 @@ class TrackerNode:
                 self._publish(step)
 
     def _on_uav(self, msg: Any) -> None:
-        p = self._sample(msg)
-        self._record_pose("uav", p, msg.header.frame_id)
+        p, log_ns = self._sample(msg)
+        self._record_pose("uav", p, msg.header.frame_id, log_ns)
         self.supervisor.uav = p
         if self.lockstep is not None:
             for step in self.lockstep.on_uav(p):
@@ -244,7 +249,8 @@ class TrackerNode:
             self.supervisor.uav = self.mav.latest()
             if self.supervisor.uav is not None:
                 self._record_pose("uav", self.supervisor.uav)
-        self._publish(self.supervisor.tick(time.monotonic(), self._now_ns()))
+        now_ns = self._now_ns()  # the period's log time: the instant its poses are judged
+        self._publish(self.supervisor.tick(time.monotonic(), now_ns), now_ns)
 
     def _on_watchdog(self) -> None:
         """Deterministic mode: no UGV pose for stale_after_s (wall clock) stops the robot.
@@ -255,7 +261,7 @@ class TrackerNode:
             why = f"ugv: no pose for {idle:.3f} s" if self.steps else "ugv: no pose received yet"
             self._publish(Step(0.0, 0.0, faults=(why,), stamp_ns=self._now_ns()))
 
-    def _publish(self, step: Step) -> None:
+    def _publish(self, step: Step, log_ns: int | None = None) -> None:
         msg = Twist()
         msg.linear.x = step.linear_m_s
         msg.angular.z = step.angular_rad_s
@@ -264,7 +270,7 @@ class TrackerNode:
         self.last = step
         self.last_step_wall = time.monotonic()
         self.zero_sent = step.linear_m_s == 0.0 and step.angular_rad_s == 0.0
-        ns = self._now_ns()
+        ns = self._now_ns() if log_ns is None else log_ns
         if self.recorder is not None:
             self.recorder.twist(self.cmd_pub.topic_name, ns, step.linear_m_s, step.angular_rad_s)
             level, text, values = self._state(step)
