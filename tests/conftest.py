@@ -39,7 +39,9 @@ settings.register_profile(
     print_blob=True,
     suppress_health_check=[HealthCheck.too_slow],
 )
-settings.register_profile("dev", deadline=None)
+# derandomize=False said, not inherited: with CI set in the environment, hypothesis's own
+# defaults are derandomised, and "dev" would then draw the same examples every run.
+settings.register_profile("dev", derandomize=False, deadline=None)
 settings.load_profile(os.environ.get(PROFILE_ENV, "dev"))
 
 SLOW_MODULES = ("test_docker", "test_api_fuzz")
