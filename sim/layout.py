@@ -61,7 +61,15 @@ S_INSIDE = 49  # 1 while inside the arrival radius (left beyond twice the radius
 S_LAT_HEAD = 50  # ring buffer of delayed commands: write index
 S_LAT_BUF = 51  # then MAX_LATENCY_STEPS pairs (u_linear, u_angular)
 MAX_LATENCY_STEPS = 32
-N_STATE = S_LAT_BUF + 2 * MAX_LATENCY_STEPS
+N_STATE_PAPER = S_LAT_BUF + 2 * MAX_LATENCY_STEPS
+"""The state columns of the paper's controllers (the kernel's stored reference cases hash these)."""
+# The memory of the related work's controllers and switching methods, appended so that the
+# columns above keep their places (each block is cleared with the rest by sim.engine.reset_state).
+S_PP0 = N_STATE_PAPER  # pure pursuit: the UAV's recent track and its bookkeeping
+N_PP_STATE = 72
+S_SW0 = S_PP0 + N_PP_STATE  # switching without a bump: velocity form, bumpless, gain filter, rate
+N_SW_STATE = 12
+N_STATE = S_SW0 + N_SW_STATE
 
 # --- per-robot float parameters, float64 [N, N_PARAM] --------------------------------------
 P_X0 = 0  # start pose
@@ -92,11 +100,18 @@ P_ARRIVE = 29  # arrival radius [m]: inside it the heading command holds still (
 # entered below the radius, left beyond twice it, so that noise at the edge does not chatter
 P_TGT0 = 30  # target parameters (sim.target)
 N_TGT = 16
-N_PARAM = P_TGT0 + N_TGT
+# The related work's parameters, appended (see the state's blocks above).
+P_PP0 = P_TGT0 + N_TGT  # pure pursuit: lookahead, gains
+N_PP_PARAM = 6
+P_SW0 = P_PP0 + N_PP_PARAM  # switching without a bump: filter time constant, rate limits
+N_SW_PARAM = 4
+P_FZ0 = P_SW0 + N_SW_PARAM  # fuzzy gain scheduler
+N_FZ_PARAM = 4
+N_PARAM = P_FZ0 + N_FZ_PARAM
 
 # --- per-robot integer parameters, int64 [N, N_IPARAM] -------------------------------------
-I_CTRL = 0  # CTRL_PID or CTRL_EXPERT
-I_SMOOTH = 1  # SMOOTH_NONE, SMOOTH_ERROR or SMOOTH_TIME
+I_CTRL = 0  # CTRL_* below
+I_SMOOTH = 1  # SMOOTH_* below
 I_KB = 2  # index of the rule table in the packed tables
 I_SEED = 3  # noise seed
 I_LATENCY = 4  # command latency [control periods]
@@ -105,13 +120,21 @@ I_TGT_KIND = 6
 I_TBL_START = 7  # recorded trajectory: first row in the packed table
 I_TBL_LEN = 8
 I_SUBSTEPS = 9  # physics substeps per control period
-N_IPARAM = 10
+I_FZ = 10  # fuzzy gain scheduler: index of its rule base in the packed fuzzy pool
+N_IPARAM = 11
 
 CTRL_PID = 0
 CTRL_EXPERT = 1
+CTRL_PURE_PURSUIT = 2
+CTRL_SCHEDULED = 3  # the rule table's gains interpolated between the cells' centres
+CTRL_FUZZY = 4
 SMOOTH_NONE = 0
 SMOOTH_ERROR = 1
 SMOOTH_TIME = 2
+SMOOTH_VELOCITY = 3  # the PID in velocity (incremental) form
+SMOOTH_BUMPLESS = 4  # the integral re-initialised at a switch so the output is continuous
+SMOOTH_GAIN_FILTER = 5  # a first-order filter on the gains
+SMOOTH_RATE = 6  # a rate limit on the command
 
 # --- per-step record, float64 [N, steps, N_REC] (only when a trace is asked for) -----------
 REC_FIELDS = (

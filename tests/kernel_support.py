@@ -59,7 +59,7 @@ def _recorded(case: Case, steps: int, parallel: bool = False) -> Values:
 
 def _values(rec: np.ndarray, state: np.ndarray, clock: np.ndarray, dt: float) -> Values:
     out = {name: rec[:, i].copy() for i, name in enumerate(L.REC_FIELDS)}
-    out["state"] = state.copy()
+    out["state"] = state[:, : L.N_STATE_PAPER].copy()
     out["clock"] = clock.astype(np.float64)
     out["metrics"] = finalize_array(state, dt)
     return out
@@ -103,7 +103,8 @@ def _parallel_batch() -> Values:
                   duration_s=3.0 + 0.02 * (i % 7)) for i in range(130)]  # fmt: skip
     batch = Batch(cases, parallel=True)
     batch.run(chunk_steps=1000)
-    return {"state": batch.state.copy(), "clock": batch.clock.astype(np.float64),
+    return {"state": batch.state[:, : L.N_STATE_PAPER].copy(),
+            "clock": batch.clock.astype(np.float64),
             "metrics": finalize_array(batch.state, batch.dt_s)}  # fmt: skip
 
 
