@@ -85,6 +85,9 @@ class RunOptions(BaseModel):
     distance_band_m: Number = _opt("distance_band_m", "controller", "M")
     angle_band_deg: Number = _opt("angle_band_deg", "controller", "DEG")
     window_s: Number = _opt("window_s", "controller", "S")
+    gain_filter_tau_s: Number = _opt("gain_filter_tau_s", "controller", "S")
+    rate_limit_linear: Number = _opt("rate_limit_linear", "controller", "UNITS_S")
+    rate_limit_angular: Number = _opt("rate_limit_angular", "controller", "UNITS_S")
     pid_gains: tuple[GainValue, GainValue, GainValue, GainValue, GainValue, GainValue] = _opt(
         "pid_gains", "controller", "KPA,KIA,KDA,KPL,KIL,KDL"
     )
@@ -123,6 +126,8 @@ class RunOptions(BaseModel):
             duration_s=self.duration_s, start=self.start, formation_offset_m=self.offset,
             dt_s=self.dt_s, smoothing=self.smoothing, distance_band_m=self.distance_band_m,
             angle_band_deg=self.angle_band_deg, window_s=self.window_s,
+            gain_filter_tau_s=self.gain_filter_tau_s, rate_limit_linear=self.rate_limit_linear,
+            rate_limit_angular=self.rate_limit_angular,
             pid_gains=self.pid_gains,
             vehicle=dataclasses.replace(
                 _VEHICLE, command_scale=self.command_scale, speed_max_m_s=self.speed_max_m_s,

@@ -27,19 +27,34 @@ tests/test_kb_table1.py checks them against kb/data/table1.json)."""
 
 CONTROLLER_NAMES: tuple[str, ...] = P.CONTROLLER.choices
 SMOOTHING_MODES: tuple[str, ...] = P.SMOOTHING.choices
-_SMOOTHING_CODES = {"none": L.SMOOTH_NONE, "error": L.SMOOTH_ERROR, "time": L.SMOOTH_TIME}
+_SMOOTHING_CODES = {
+    "none": L.SMOOTH_NONE,
+    "error": L.SMOOTH_ERROR,
+    "time": L.SMOOTH_TIME,
+    "velocity": L.SMOOTH_VELOCITY,
+    "bumpless": L.SMOOTH_BUMPLESS,
+    "filter": L.SMOOTH_GAIN_FILTER,
+    "rate": L.SMOOTH_RATE,
+}
 
 
 @dataclass(frozen=True)
 class Smoothing:
-    """The cubic smoothing of eq. (15) (SPEC §5). mode: "error" (bands of full width
-    distance_band_m / angle_band_deg centred on each threshold), "time" (a window of window_s
-    after each switch) or "none"."""
+    """How gains switch without a bump (docs/model.md). mode: the cubic of eq. (15) (SPEC
+    §5) in the error domain, "error" (bands of full width distance_band_m / angle_band_deg
+    centred on each threshold), or in time, "time" (a window of window_s after each switch);
+    or one of the other ways: "velocity" (the PID in incremental form), "bumpless" (the
+    integral re-initialised at a switch), "filter" (a first-order filter of time constant
+    gain_filter_tau_s on the gains), "rate" (each command's change limited to
+    rate_limit_linear / rate_limit_angular command units per second); or "none"."""
 
     mode: str = P.SMOOTHING.default
     distance_band_m: float = P.DISTANCE_BAND.default
     angle_band_deg: float = P.ANGLE_BAND.default
     window_s: float = P.WINDOW.default
+    gain_filter_tau_s: float = P.GAIN_FILTER_TAU.default
+    rate_limit_linear: float = P.RATE_LIMIT_LINEAR.default
+    rate_limit_angular: float = P.RATE_LIMIT_ANGULAR.default
 
 
 @dataclass(frozen=True, eq=False)
@@ -66,11 +81,14 @@ class ControllerSpec:
         P.DERIVATIVE_TAU.check(self.derivative_tau_s)
         P.ARRIVAL_RADIUS.check(self.arrival_radius_m)
         sm = self.smoothing
-        if sm.mode not in (*SMOOTHING_MODES, "none"):
-            raise P.ParameterError("smoothing", f"{sm.mode!r}: use error or time")
+        if sm.mode != "none":
+            P.SMOOTHING.check(sm.mode)
         P.DISTANCE_BAND.check(sm.distance_band_m)
         P.ANGLE_BAND.check(sm.angle_band_deg)
         P.WINDOW.check(sm.window_s)
+        P.GAIN_FILTER_TAU.check(sm.gain_filter_tau_s)
+        P.RATE_LIMIT_LINEAR.check(sm.rate_limit_linear)
+        P.RATE_LIMIT_ANGULAR.check(sm.rate_limit_angular)
         if sm.mode == "error":
             check_band_widths(self.table, sm.distance_band_m, math.radians(sm.angle_band_deg))
 

@@ -161,6 +161,9 @@ def pack_case(fp: np.ndarray, ip: np.ndarray, c: Case) -> None:
     fp[L.P_HALF_L] = sm.distance_band_m / 2.0
     fp[L.P_HALF_A] = math.radians(sm.angle_band_deg) / 2.0
     fp[L.P_WINDOW] = sm.window_s
+    fp[L.P_SW_TAU] = sm.gain_filter_tau_s
+    fp[L.P_SW_RATE_L] = sm.rate_limit_linear
+    fp[L.P_SW_RATE_A] = sm.rate_limit_angular
     fp[L.P_DTAU] = ctl.derivative_tau_s
     fp[L.P_SIG_POS] = c.noise.pose_std_m
     fp[L.P_SIG_YAW] = math.radians(c.noise.yaw_std_deg)

@@ -58,7 +58,7 @@ from sim.expert import (
     wrap_angle,
 )
 from sim.noise import STREAM_FLOOR, STREAM_POSE, STREAM_TARGET, STREAM_YAW, normal_pair
-from sim.pid import Period, PidGains, pid_step
+from sim.pid import Period, PidGains, pid_step, velocity_step
 from sim.target import Recorded, target_track
 from sim.vehicle import move, wheel_loop, wheel_setpoints
 
@@ -322,9 +322,11 @@ def _control(world, n, j, s, dt, work, rec, scratch):  # fmt: skip
     inside, e_a_ctl, abs_e_a = _arrival(st, p[L.P_ARRIVE], e_l, e_a)
     rule, share = _gains(world, q, p, (e_l, abs_e_a), (work[W_HALF_L, j], work[W_HALF_A, j]),
                          g, cub)  # fmt: skip
+    if q[L.I_SMOOTH] == L.SMOOTH_GAIN_FILTER:
+        _filter_gains(st, g, p[L.P_SW_TAU], dt)
     switched = has_prev & (rule != int(st[L.S_RULE_PREV]))
     period = Period(dt, 1.0 / dt, work[W_ALPHA_D, j])
-    lin, ang = _channels(st, g, (e_l, e_a, e_a_ctl, inside), has_prev, period,
+    lin, ang = _channels(st, q, g, (e_l, e_a, e_a_ctl, inside), has_prev, period,
                          (work[W_LIM_L, j], work[W_LIM_A, j]))  # fmt: skip
     u_l, u_a, share = _smooth(st, p, q, (switched, has_prev), g, (lin, ang, share), dt, cub)
     cfg = metrics.MetricSettings(p[L.P_TOL], p[L.P_SS_FROM], work[W_HEAD, j])
@@ -386,9 +388,68 @@ def _fixed_gains(p, g, cub):  # fmt: skip
 
 
 @njit(cache=True, inline="always")
-def _channels(st, g, errors, has_prev, period, limits):  # fmt: skip
-    """The two channels' period by the controller's form: today the PID of eq. (13), (14)."""
+def _filter_gains(st, g, tau, dt):  # fmt: skip
+    """`filter` smoothing: the six gains in g through a first-order filter of time constant
+    tau [s], g_f <- g_f + (1 - exp(-dt / tau)) (g - g_f), exact for gains held over a
+    period; the first period starts the filter at the gains of the first rule."""
+    if st[L.S_SW_GF_ON] > 0.5:
+        a = 1.0 - math.exp(-dt / tau)
+        for i in range(6):
+            f = st[L.S_SW_GF0 + i]
+            f += a * (g[i] - f)
+            st[L.S_SW_GF0 + i] = f
+            g[i] = f
+    else:
+        for i in range(6):
+            st[L.S_SW_GF0 + i] = g[i]
+        st[L.S_SW_GF_ON] = 1.0
+
+
+@njit(cache=True, inline="always")
+def _channels(st, q, g, errors, has_prev, period, limits):  # fmt: skip
+    """The two channels' period by the controller's form: the PID of eq. (13), (14), in
+    velocity form under `velocity` smoothing, its integrals re-initialised at a change of
+    gains under `bumpless`."""
+    mode = q[L.I_SMOOTH]
+    if mode == L.SMOOTH_VELOCITY:
+        return _velocity_channels(st, g, errors, has_prev, period, limits)
+    if mode == L.SMOOTH_BUMPLESS:
+        _bumpless_integrals(st, g, has_prev)
     return _pid_channels(st, g, errors, has_prev, period, limits)
+
+
+@njit(cache=True, inline="always")
+def _velocity_channels(st, g, errors, has_prev, period, limits):  # fmt: skip
+    """`velocity` smoothing: both channels in velocity form (sim.pid.velocity_step) from the
+    previous commands and filtered derivatives. Inside the arrival radius the heading's error
+    and its change are 0: the heading command holds (its derivative part decays)."""
+    e_l, e_a, e_a_ctl, inside = errors
+    de_l = e_l - st[L.S_EL_PREV]
+    de_a = 0.0 if inside else wrap_angle(e_a - st[L.S_EA_PREV])
+    lin = velocity_step(e_l, de_l, has_prev, st[L.S_UL_PREV], st[L.S_DF_L],
+                        PidGains(g[3], g[4], g[5]), period, limits[0])  # fmt: skip
+    ang = velocity_step(e_a_ctl, de_a, has_prev, st[L.S_UA_PREV], st[L.S_DF_A],
+                        PidGains(g[0], g[1], g[2]), period, limits[1])  # fmt: skip
+    return lin, ang
+
+
+@njit(cache=True, inline="always")
+def _bumpless_integrals(st, g, has_prev):  # fmt: skip
+    """`bumpless` smoothing: when kp or kd of a channel changed since the previous period
+    (a rule switch, a table swapped in), its integral is re-initialised so that the new gains
+    would have given the previous output from the previous errors, i = u_prev - kp_new e_prev
+    - kd_new d_prev: this period's output is then the previous one plus the error change's
+    part. Keeps this period's kp, kd for the next."""
+    if has_prev:
+        if (g[3] != st[L.S_SW_BL_KP_L]) | (g[5] != st[L.S_SW_BL_KD_L]):
+            st[L.S_INT_L] = st[L.S_UL_PREV] - g[3] * st[L.S_EL_PREV] - g[5] * st[L.S_DF_L]
+        if (g[0] != st[L.S_SW_BL_KP_A]) | (g[2] != st[L.S_SW_BL_KD_A]):
+            e_prev = 0.0 if st[L.S_INSIDE] > 0.5 else st[L.S_EA_PREV]
+            st[L.S_INT_A] = st[L.S_UA_PREV] - g[0] * e_prev - g[2] * st[L.S_DF_A]
+    st[L.S_SW_BL_KP_L] = g[3]
+    st[L.S_SW_BL_KD_L] = g[5]
+    st[L.S_SW_BL_KP_A] = g[0]
+    st[L.S_SW_BL_KD_A] = g[2]
 
 
 @njit(cache=True, inline="always")
@@ -409,12 +470,29 @@ def _pid_channels(st, g, errors, has_prev, period, limits):  # fmt: skip
 @njit(cache=True, inline="always")
 def _smooth(st, p, q, flags, g, out, dt, cub):  # fmt: skip
     """The bumpless switch on the output, by the smoothing mode: the time-domain transition,
-    or the channels' outputs as they are. flags: (switched, has_prev); out: (lin, ang,
-    share). Returns (u_l, u_a, share)."""
+    the rate limit, or the channels' outputs as they are. flags: (switched, has_prev); out:
+    (lin, ang, share). Returns (u_l, u_a, share)."""
     lin, ang, share = out
-    if q[L.I_SMOOTH] != L.SMOOTH_TIME:
-        return lin.u, ang.u, share
-    return _time_transition(st, p[L.P_WINDOW], flags, g, (lin, ang), dt, cub)
+    mode = q[L.I_SMOOTH]
+    if mode == L.SMOOTH_TIME:
+        return _time_transition(st, p[L.P_WINDOW], flags, g, (lin, ang), dt, cub)
+    if mode == L.SMOOTH_RATE:
+        u_l = _rate_limit(lin.u, st[L.S_UL_PREV], p[L.P_SW_RATE_L] * dt)
+        u_a = _rate_limit(ang.u, st[L.S_UA_PREV], p[L.P_SW_RATE_A] * dt)
+        return u_l, u_a, share
+    return lin.u, ang.u, share
+
+
+@njit(cache=True, inline="always")
+def _rate_limit(u, u_prev, most):  # fmt: skip
+    """`rate` smoothing: the command u moved from the previous one (0 at rest, before the
+    first period) by at most `most` (the rate limit times dt); u itself when within it."""
+    du = u - u_prev
+    if du > most:
+        return u_prev + most
+    if du < -most:
+        return u_prev - most
+    return u  # (exactly: u_prev + du may differ from u in its last bit)
 
 
 @njit(cache=True, inline="always")

@@ -70,6 +70,14 @@ N_PP_STATE = 72
 S_SW0 = S_PP0 + N_PP_STATE  # switching without a bump: velocity form, bumpless, gain filter, rate
 N_SW_STATE = 12
 N_STATE = S_SW0 + N_SW_STATE
+# Switching without a bump (block S_SW0): the gain filter's gains in force (GAIN_NAMES'
+# order), and the kp, kd of the previous period that tell the bumpless switch a change.
+S_SW_GF0 = S_SW0 + 0  # filter: the six filtered gains
+S_SW_GF_ON = S_SW0 + 6  # filter: 1 once the filter holds gains
+S_SW_BL_KP_L = S_SW0 + 7  # bumpless: kp_l, kd_l, kp_a, kd_a of the previous period
+S_SW_BL_KD_L = S_SW0 + 8
+S_SW_BL_KP_A = S_SW0 + 9
+S_SW_BL_KD_A = S_SW0 + 10
 
 # --- per-robot float parameters, float64 [N, N_PARAM] --------------------------------------
 P_X0 = 0  # start pose
@@ -108,6 +116,9 @@ N_SW_PARAM = 4
 P_FZ0 = P_SW0 + N_SW_PARAM  # fuzzy gain scheduler
 N_FZ_PARAM = 4
 N_PARAM = P_FZ0 + N_FZ_PARAM
+P_SW_TAU = P_SW0 + 0  # filter: the gains' time constant [s]
+P_SW_RATE_L = P_SW0 + 1  # rate: most change of u_linear [command units / s]
+P_SW_RATE_A = P_SW0 + 2  # ... of u_angular
 
 # --- per-robot integer parameters, int64 [N, N_IPARAM] -------------------------------------
 I_CTRL = 0  # CTRL_* below

@@ -204,9 +204,12 @@ SMOOTHING = _p(
     "smoothing",
     "",
     "error",
-    "expert-smooth: cubic in the error domain (error) or in time (time)",
+    "expert-smooth's way of switching gains without a bump: the cubic in the error domain "
+    "(error) or in time (time), the PID in velocity form (velocity), the integral "
+    "re-initialised at a switch (bumpless), a first-order filter on the gains (filter), a "
+    "rate limit on the commands (rate)",
     kind="choice",
-    choices=("error", "time"),
+    choices=("error", "time", "velocity", "bumpless", "filter", "rate"),
 )
 DISTANCE_BAND = _p(
     "distance_band_m",
@@ -229,6 +232,33 @@ ANGLE_BAND = _p(
     high=180.0,
 )
 WINDOW = _p("window_s", "s", 0.5, "time-domain smoothing window", low=0.0, high=60.0, low_open=True)
+GAIN_FILTER_TAU = _p(
+    "gain_filter_tau_s",
+    "s",
+    0.3,
+    "filter smoothing: time constant of the first-order filter on the six gains",
+    low=0.0,
+    high=60.0,
+    low_open=True,
+)
+RATE_LIMIT_LINEAR = _p(
+    "rate_limit_linear",
+    "units/s",
+    1.0,
+    "rate smoothing: most change of u_linear per second (command units per second)",
+    low=0.0,
+    high=1e4,
+    low_open=True,
+)
+RATE_LIMIT_ANGULAR = _p(
+    "rate_limit_angular",
+    "units/s",
+    4.0,
+    "rate smoothing: most change of u_angular per second (command units per second)",
+    low=0.0,
+    high=1e4,
+    low_open=True,
+)
 PID_GAINS = _p(
     "pid_gains",
     "command units",
@@ -426,6 +456,9 @@ PARAMS: dict[str, Param] = {
         DISTANCE_BAND,
         ANGLE_BAND,
         WINDOW,
+        GAIN_FILTER_TAU,
+        RATE_LIMIT_LINEAR,
+        RATE_LIMIT_ANGULAR,
         PID_GAINS,
         ARRIVAL_RADIUS,
         DERIVATIVE_TAU,

@@ -6,6 +6,9 @@
 - The derivative acts on the error, low-pass filtered (time constant tau), zero on the first
   period; for the angular channel the error difference is wrapped across +-pi first.
 - The output is clamped to +-limit (the driver's limit in command units).
+- `velocity_step` is the same channel in velocity (incremental) form: the output moves by
+  the increments of the three terms at the gains in force, so a change of any gain never
+  jumps it, and with no integral state there is nothing to wind up.
 
 The small tuples below are what the compiled kernel passes between its parts; numba keeps
 them in registers, so naming the values costs nothing.
@@ -73,3 +76,32 @@ def pid_step(
     trial = min(max(trial, -limit), limit)
     u = min(max(p + trial + d, -limit), limit)
     return Channel(e, u, p, trial, d, dfilt, limit)
+
+
+@njit(cache=True, inline="always")
+def velocity_step(
+    e: float,
+    de: float,
+    has_prev: bool,
+    u_prev: float,
+    dfilt: float,
+    gains: PidGains,
+    period: Period,
+    limit: float,
+) -> Channel:
+    """One period in velocity form: u_k = u_{k-1} + kp (e_k - e_{k-1}) + ki e_k dt
+    + kd (d_k - d_{k-1}), d the filtered derivative of `pid_step`, clamped to +-limit.
+    de: e_k - e_{k-1} (wrapped for angles; e_{-1} = 0); u_prev: the previous output (0
+    before the first period); dfilt: the previous filtered derivative. The terms returned
+    are the position form's p = kp e and d = kd d_k, and i = u - p - d (what the integral
+    would hold)."""
+    if has_prev:
+        df = dfilt + period.alpha_d * (de * period.inv_dt - dfilt)
+    else:
+        dfilt = 0.0
+        df = 0.0
+    du = gains.kp * de + gains.ki * e * period.dt + gains.kd * (df - dfilt)
+    u = min(max(u_prev + du, -limit), limit)
+    p = gains.kp * e
+    d = gains.kd * df
+    return Channel(e, u, p, u - p - d, d, df, limit)

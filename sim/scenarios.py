@@ -37,6 +37,9 @@ class RunSpec:
     distance_band_m: float = _SMOOTHING.distance_band_m
     angle_band_deg: float = _SMOOTHING.angle_band_deg
     window_s: float = _SMOOTHING.window_s
+    gain_filter_tau_s: float = _SMOOTHING.gain_filter_tau_s
+    rate_limit_linear: float = _SMOOTHING.rate_limit_linear
+    rate_limit_angular: float = _SMOOTHING.rate_limit_angular
     pid_gains: Gains6 = TRADITIONAL_GAINS
     arrival_radius_m: float = P.ARRIVAL_RADIUS.default
     substeps: int = P.SUBSTEPS.default
@@ -46,7 +49,9 @@ class RunSpec:
 
     @property
     def smoothing_params(self) -> Smoothing:
-        return Smoothing(self.smoothing, self.distance_band_m, self.angle_band_deg, self.window_s)
+        return Smoothing(self.smoothing, self.distance_band_m, self.angle_band_deg, self.window_s,
+                         self.gain_filter_tau_s, self.rate_limit_linear,
+                         self.rate_limit_angular)  # fmt: skip
 
 
 def duration_for(target: TargetSpec, spec: RunSpec) -> float:

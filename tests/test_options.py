@@ -94,7 +94,8 @@ def test_every_field_is_documented_with_a_unit_and_is_a_flag_of_run() -> None:
 def test_the_flags_keep_their_spelling() -> None:
     assert [flag_of(f) for f in RunOptions.model_fields] == [
         "--scenario", "--controller", "--seed", "--duration", "--start", "--offset", "--dt",
-        "--smoothing", "--distance-band", "--angle-band", "--window", "--pid-gains",
+        "--smoothing", "--distance-band", "--angle-band", "--window", "--gain-filter-tau",
+        "--rate-limit-linear", "--rate-limit-angular", "--pid-gains",
         "--command-scale", "--speed-max", "--turn-rate-max", "--pose-noise", "--yaw-noise",
         "--mocap-rate", "--latency", "--floor-noise", "--tolerance", "--steady-window",
         "--arrival-radius",
