@@ -76,6 +76,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     compare = sub.add_parser("compare", help="the three controllers on one scenario (Table 2)")
     add_run_options(compare, exclude=("controller",))
+    compare.add_argument(
+        "--smoothings", metavar="LIST", default=None,
+        help="run expert-smooth once per smoothing mode of this comma-separated list (rows "
+        "expert-smooth:MODE), or all of them: all",
+    )  # fmt: skip
     compare.add_argument("--json", action="store_true", help="print the comparison as JSON")
     compare.set_defaults(handler=_compare)
 
@@ -208,9 +213,10 @@ def _fmt(v: Any, unit: str) -> str:
 def _table(columns: dict[str, dict[str, Any]]) -> str:
     names = list(columns)
     width = max(len(r.label) for r in METRIC_ROWS)
-    lines = ["".ljust(width) + "".join(n.rjust(16) for n in names)]
+    col = max(16, *(len(n) + 2 for n in names))  # (expert-smooth:bumpless)
+    lines = ["".ljust(width) + "".join(n.rjust(col) for n in names)]
     for r in METRIC_ROWS:
-        cells = "".join(_fmt(_metric(columns[n], r.key), r.unit).rjust(16) for n in names)
+        cells = "".join(_fmt(_metric(columns[n], r.key), r.unit).rjust(col) for n in names)
         lines.append(r.label.ljust(width) + cells)
     return "\n".join(lines)
 
@@ -249,12 +255,20 @@ def _compare(args: argparse.Namespace) -> int:
     from app import runs
 
     options = run_options(args)
+    smoothings: list[str] = []
+    if args.smoothings is not None:
+        try:
+            smoothings = runs.check_smoothings(args.smoothings.split(","))
+        except ParameterError as exc:
+            raise CliError(f"--smoothings: {exc.message}") from None
     table, target = _inputs(args, options)
-    result = _cli_errors(lambda: runs.compare(options, table, target))
+    result = _cli_errors(lambda: runs.compare(options, table, target, smoothings))
     if args.json:
         print(_dumps(result.metrics))
     else:
-        print(f"scenario {target.name}, seed {options.seed}, {result.cases[0].duration_s:g} s")
+        how = "" if smoothings else f", expert-smooth with {options.smoothing} smoothing"
+        print(f"scenario {target.name}, seed {options.seed}, {result.cases[0].duration_s:g} s"
+              f"{how}")  # fmt: skip
         print(_table(result.metrics))
     for problem in result.diverged:
         print(f"expertpid: {problem}", file=sys.stderr)

@@ -11,7 +11,7 @@ Memory does not grow with a run's duration: metrics are kept online, records are
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -23,6 +23,7 @@ from app.options import RunOptions, check_periods
 from app.sweep import direction
 from kb.problems import problems
 from sim import layout as L
+from sim import params as P
 from sim.controllers import CONTROLLER_NAMES
 from sim.engine import Batch, Case
 from sim.expert import RuleTable
@@ -36,8 +37,10 @@ __all__ = [
     "TRACE_CHUNK",
     "Comparison",
     "case_for",
+    "check_smoothings",
     "compare",
     "comparison_cases",
+    "comparison_labels",
     "file_target",
     "json_metrics",
     "run",
@@ -102,9 +105,47 @@ def case_for(options: RunOptions, table: RuleTable, target: TargetSpec,
     return case
 
 
-def comparison_cases(options: RunOptions, table: RuleTable, target: TargetSpec) -> list[Case]:
-    """The three controllers' cases of one comparison, in CONTROLLER_NAMES' order."""
-    return [case_for(options, table, target, name) for name in CONTROLLER_NAMES]
+SMOOTHED = "expert-smooth"
+"""The controller a comparison runs once per smoothing mode when asked to."""
+
+
+def check_smoothings(smoothings: Sequence[str], field: str = "smoothings") -> list[str]:
+    """Smoothing modes of a comparison (sim.params.SMOOTHING's choices; "all": every one),
+    each once; ParameterError(field) naming the first that is not one."""
+    if list(smoothings) == ["all"]:
+        return list(P.SMOOTHING.choices)
+    out: list[str] = []
+    for i, mode in enumerate(smoothings):
+        if mode not in P.SMOOTHING.choices:
+            raise ParameterError(f"{field}[{i}]", f"{str(mode)[:40]!r} is not "
+                                 f"{P.SMOOTHING.bounds_text()}, or all")  # fmt: skip
+        if mode not in out:
+            out.append(mode)
+    return out
+
+
+def comparison_labels(smoothings: Sequence[str] = ()) -> list[str]:
+    """The rows of a comparison, in CONTROLLER_NAMES' order: each controller, and with
+    smoothings expert-smooth once per mode, labelled `expert-smooth:MODE`."""
+    out: list[str] = []
+    for name in CONTROLLER_NAMES:
+        if name == SMOOTHED and smoothings:
+            out += [f"{name}:{mode}" for mode in smoothings]
+        else:
+            out.append(name)
+    return out
+
+
+def comparison_cases(options: RunOptions, table: RuleTable, target: TargetSpec,
+                     smoothings: Sequence[str] = ()) -> list[Case]:  # fmt: skip
+    """The cases of one comparison, in comparison_labels' order (a label's smoothing mode
+    in place of the options' own)."""
+    cases = []
+    for label in comparison_labels(smoothings):
+        name, _, mode = label.partition(":")
+        opts = options.model_copy(update={"smoothing": mode}) if mode else options
+        cases.append(case_for(opts, table, target, name))
+    return cases
 
 
 # --- results --------------------------------------------------------------------------------
@@ -155,24 +196,29 @@ def run(case: Case, on_rows: Callable[[np.ndarray], None] | None = None) -> Batc
 
 @dataclass(frozen=True)
 class Comparison:
-    """`expertpid compare`: each controller's metrics (JSON-ready, keyed by name), the
-    divergence messages, and the cases run."""
+    """`expertpid compare`: each row's metrics (JSON-ready, keyed by its label: the
+    controller's name, `expert-smooth:MODE` for one smoothing of several), the divergence
+    messages, the cases run and their labels."""
 
     metrics: dict[str, dict[str, Any]]
     diverged: list[str]
     cases: list[Case]
+    labels: tuple[str, ...] = CONTROLLER_NAMES
 
 
-def compare(options: RunOptions, table: RuleTable, target: TargetSpec) -> Comparison:
-    """The three controllers on one scenario, in one batch (Table 2 of the paper)."""
-    cases = comparison_cases(options, table, target)
+def compare(options: RunOptions, table: RuleTable, target: TargetSpec,
+            smoothings: Sequence[str] = ()) -> Comparison:  # fmt: skip
+    """The three controllers on one scenario, in one batch (Table 2 of the paper); with
+    smoothings (modes checked by check_smoothings), expert-smooth once per mode."""
+    labels = comparison_labels(smoothings)
+    cases = comparison_cases(options, table, target, smoothings)
     results: dict[str, dict[str, Any]] = {}
     diverged = []
-    for name, m in zip(CONTROLLER_NAMES, Batch(cases).run(), strict=True):
+    for name, m in zip(labels, Batch(cases).run(), strict=True):
         results[name], reason = json_metrics(m.to_dict(), name)
         if reason:
             diverged.append(reason)
-    return Comparison(results, diverged, cases)
+    return Comparison(results, diverged, cases, tuple(labels))
 
 
 def sweep_values(values: Any, field: str, what: str) -> list[float]:
@@ -223,10 +269,11 @@ def sweep(options: RunOptions, table: RuleTable, target: TargetSpec, scales: lis
     return out
 
 
-def trajectories(cases: list[Case], points: int, max_periods: int) -> dict[str, Any]:
-    """The runs again, recorded, as x-y polylines of at most `points` points each (and the
-    reference point the UGV follows, from the first run); {} for no points or runs longer
-    than max_periods (recording them would double the work)."""
+def trajectories(cases: list[Case], points: int, max_periods: int,
+                 names: Sequence[str] = CONTROLLER_NAMES) -> dict[str, Any]:  # fmt: skip
+    """The runs again, recorded, as x-y polylines of at most `points` points each, keyed by
+    names (and the reference point the UGV follows, from the first run); {} for no points or
+    runs longer than max_periods (recording them would double the work)."""
     total = max(int(c.n_steps or 0) for c in cases)
     if points <= 0 or total > max_periods:
         return {}
@@ -250,6 +297,6 @@ def trajectories(cases: list[Case], points: int, max_periods: int) -> dict[str, 
         clean = [[float(v) if math.isfinite(v) else None for v in col] for col in a.T]
         return {"x": clean[0], "y": clean[1]}
 
-    out = {name: polyline(xs[i]) for i, name in enumerate(CONTROLLER_NAMES)}
+    out = {name: polyline(xs[i]) for i, name in enumerate(names)}
     out["reference"] = polyline(ref)
     return out

@@ -132,6 +132,9 @@ class Lab {
     $("distance-band").value = st.distance_band_m;
     $("angle-band").value = st.angle_band_deg;
     $("window").value = st.window_s;
+    $("gain-filter-tau").value = st.gain_filter_tau_s;
+    $("rate-limit-linear").value = st.rate_limit_linear;
+    $("rate-limit-angular").value = st.rate_limit_angular;
     $("session-info").textContent = `session ${s.id}: ${s.state}, t = ${s.t.toFixed(2)} s`;
   }
 

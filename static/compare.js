@@ -8,6 +8,7 @@ import { call, el, fmt, href } from "./api.js";
 
 const $ = (id) => document.getElementById(id);
 const COLORS = { pid: "#6c757d", expert: "#d1495b", "expert-smooth": "#1d4e89", reference: "#edae49" };
+const EXTRA_COLORS = ["#1d4e89", "#2a9d8f", "#8e44ad", "#e76f51", "#264653", "#b5838d", "#588157"];
 
 const pick = (m, key) => key.split(".").reduce((o, k) => (o == null ? o : o[k]), m);
 
@@ -38,6 +39,7 @@ export class Compare {
     const s = { ...(this.lab.session?.settings ?? {}) };
     for (const k of ["kb_id", "kb_version", "real_time_factor", "controller"]) delete s[k];
     const body = { ...s, kb: this.lab.editor.draft };
+    if ($("compare-smoothings").checked) body.smoothings = ["all"];
     if (String(s.scenario).endsWith(".csv")) {
       const csv = this.lab.csv;
       if (!csv || csv.session !== this.lab.session.id || csv.name !== s.scenario) return null;
@@ -65,7 +67,8 @@ export class Compare {
     this.lab.guide.done("compare");
     $("compare-empty").hidden = true;
     $("xy").hidden = false;
-    this.status(`${r.data.scenario}, seed ${r.data.seed}, ${fmt(r.data.duration_s)} s, knowledge base "${r.data.kb_name}"${r.data.diverged.length ? " — " + r.data.diverged.join("; ") : ""}`);
+    const how = r.data.smoothings.length ? "every smoothing" : `expert-smooth with ${r.data.smoothing} smoothing`;
+    this.status(`${r.data.scenario}, seed ${r.data.seed}, ${fmt(r.data.duration_s)} s, ${how}, knowledge base "${r.data.kb_name}"${r.data.diverged.length ? " — " + r.data.diverged.join("; ") : ""}`);
     this.renderMetrics(r.data.metrics);
     this.drawXY(r.data.trajectories);
   }
@@ -116,10 +119,13 @@ export class Compare {
       ctx.beginPath(); ctx.moveTo(0, py(g)); ctx.lineTo(W, py(g)); ctx.stroke();
       ctx.fillText(fmt(g, 3), 2, py(g) - 2);
     }
-    for (const n of ["reference", "pid", "expert-smooth", "expert"]) {
+    // The paper's three in their colours; expert-smooth:MODE rows (every smoothing) in others.
+    const order = ["reference", "pid", "expert-smooth", "expert", ...names.filter((n) => n.includes(":"))];
+    const color = (n) => COLORS[n] ?? EXTRA_COLORS[order.indexOf(n) % EXTRA_COLORS.length];
+    for (const n of order) {
       const t = traj[n];
       if (!t) continue;
-      ctx.strokeStyle = COLORS[n];
+      ctx.strokeStyle = color(n);
       ctx.lineWidth = n === "reference" ? 1 : 2;
       ctx.setLineDash(n === "reference" ? [5, 4] : n === "expert" ? [2, 2] : []);
       ctx.beginPath();
@@ -128,8 +134,8 @@ export class Compare {
     }
     ctx.setLineDash([]);
     let ly = 14;
-    for (const n of ["pid", "expert", "expert-smooth", "reference"]) {
-      ctx.fillStyle = COLORS[n];
+    for (const n of [...order.slice(1), "reference"].filter((k) => traj[k])) {
+      ctx.fillStyle = color(n);
       ctx.fillRect(W - 150, ly - 8, 14, 3);
       ctx.fillStyle = "#1b1f24";
       ctx.fillText(n === "reference" ? "UAV (reference point)" : n, W - 130, ly - 3);

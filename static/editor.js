@@ -28,7 +28,7 @@ export class Editor {
     $("kb-name").addEventListener("input", (ev) => { this.draft.name = ev.target.value; });
     $("version-compare").addEventListener("click", () => this.compareVersion());
     $("version-restore").addEventListener("click", () => this.restoreVersion());
-    for (const id of ["distance-band", "angle-band", "window"]) {
+    for (const id of ["distance-band", "angle-band", "window", "gain-filter-tau", "rate-limit-linear", "rate-limit-angular"]) {
       $(id).addEventListener("change", () => this.smoothingChanged());
     }
   }
@@ -406,8 +406,13 @@ export class Editor {
   async smoothingChanged(patch = true) {
     const bands = { distance_band_m: Number($("distance-band").value || 0), angle_band_deg: Number($("angle-band").value || 0) };
     if (patch && this.lab.session) {
-      const w = Number($("window").value);
-      const r = await this.lab.patch({ ...bands, ...(w > 0 ? { window_s: w } : {}) }, ["distance_band_m", "angle_band_deg", "window_s"]);
+      // The other smoothings' numbers, each sent when typed (an empty field keeps the session's).
+      const more = {};
+      for (const [id, field] of [["window", "window_s"], ["gain-filter-tau", "gain_filter_tau_s"],
+        ["rate-limit-linear", "rate_limit_linear"], ["rate-limit-angular", "rate_limit_angular"]]) {
+        if ($(id).value !== "") more[field] = Number($(id).value);
+      }
+      const r = await this.lab.patch({ ...bands, ...more }, ["distance_band_m", "angle_band_deg", ...Object.keys(more)]);
       if (!r) this.showProblems(this.lab.lastProblems ?? []);
     }
     const sent = structuredClone(this.draft);

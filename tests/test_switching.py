@@ -4,6 +4,7 @@ limit on the commands (docs/model.md). Each is checked against its equation work
 from the recorded errors, gains and commands of a run of the kernel."""
 
 import itertools
+import json
 import math
 import subprocess
 import sys
@@ -15,6 +16,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 import kb
+from app.cli import main
 from app.main import create_app
 from app.settings import Settings
 from sim import controllers as C
@@ -283,3 +285,54 @@ def test_a_session_runs_each_switching_mode_and_reports_its_settings(client):
         for k, v in extra.items():
             assert s["settings"][k] == v
         client.delete(f"/api/sessions/{s['id']}")
+
+
+def _cli(capsys, *args: str) -> tuple[int, str, str]:
+    code = main(list(args))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_compare_runs_expert_smooth_once_per_smoothing_as_single_runs_do(capsys, client):
+    opts = ("--scenario", "rear", "--seed", "3", "--duration", "8")
+    code, out, _ = _cli(capsys, "compare", *opts, "--smoothings", "all", "--json")
+    assert code == 0
+    got = json.loads(out)
+    labels = ["pid", "expert", *(f"expert-smooth:{m}" for m in P.SMOOTHING.choices)]
+    assert list(got) == labels
+    for mode in P.SMOOTHING.choices:
+        _, one, _ = _cli(capsys, "run", *opts, "--controller", "expert-smooth", "--smoothing",
+                         mode, "--json")  # fmt: skip
+        assert got[f"expert-smooth:{mode}"] == json.loads(one), mode
+        assert set(got[f"expert-smooth:{mode}"]["max_switch_jump"]) == {"linear", "angular"}
+    # the smoothing changes what expert-smooth does: no two modes give the same run
+    runs = {json.dumps(got[label], sort_keys=True) for label in labels[2:]}
+    assert len(runs) == len(P.SMOOTHING.choices)
+    # REST: the same numbers, and the answer names the smoothing(s)
+    r = client.post("/api/compare", json={"scenario": "rear", "seed": 3, "duration_s": 8.0,
+                                          "smoothings": ["velocity", "rate"]})  # fmt: skip
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["smoothings"] == ["velocity", "rate"]
+    assert list(body["metrics"]) == ["pid", "expert", "expert-smooth:velocity",
+                                     "expert-smooth:rate"]  # fmt: skip
+    assert body["metrics"]["expert-smooth:rate"] == got["expert-smooth:rate"]
+    assert set(body["trajectories"]) == {*body["metrics"], "reference"}
+    # one smoothing, the options' own: the rows keep their names, the header says which
+    code, text, _ = _cli(capsys, "compare", *opts, "--smoothing", "bumpless")
+    assert code == 0 and "expert-smooth with bumpless smoothing" in text.splitlines()[0]
+    r = client.post("/api/compare", json={"duration_s": 2.0, "smoothing": "filter"})
+    assert r.json()["smoothing"] == "filter" and r.json()["smoothings"] == []
+
+
+def test_compare_refuses_an_unknown_smoothing_naming_it(capsys, client):
+    proc = subprocess.run([sys.executable, "-m", "app.cli", "compare", "--smoothings",
+                           "error,cubic"], capture_output=True, text=True, timeout=120,
+                          cwd=ROOT)  # fmt: skip
+    assert proc.returncode == 2 and proc.stdout == ""
+    assert "--smoothings: 'cubic' is not one of error, time" in proc.stderr
+    for bad, field in ((["cubic"], "smoothings[0]: "), ("all", "smoothings: "),
+                       (["error"] * 7, "smoothings: ")):  # fmt: skip
+        r = client.post("/api/compare", json={"duration_s": 1.0, "smoothings": bad})
+        assert r.status_code == 422, r.text
+        assert any(p.startswith(field) for p in r.json()["problems"]), r.json()

@@ -41,7 +41,7 @@ MAX_TRAJECTORY_PERIODS = 1_000_000
 MAX_SWEEP_PERIODS = 30_000_000
 """Control periods of one sweep, all runs together (about 3 s of the batch engine)."""
 DEFAULT_TRAJECTORY_POINTS = 800
-COMPARE_EXTRA = ("kb", "scenario_csv", "trajectory_points")
+COMPARE_EXTRA = ("kb", "scenario_csv", "trajectory_points", "smoothings")
 SWEEP_EXTRA = ("kb", "scenario_csv", "scales", "speeds")
 DEFAULT_SCALES = list(SWEEP_SCALES)  # the CLI's, defined once in app/sweep.py
 DEFAULT_SPEEDS = list(SWEEP_SPEEDS)
@@ -69,6 +69,12 @@ COMPARE_FIELDS = {
         "type": "integer", "minimum": 0, "maximum": MAX_TRAJECTORY_POINTS,
         "default": DEFAULT_TRAJECTORY_POINTS,
         "description": "x-y points of each trajectory in the answer (evenly spaced in time)",
+    },
+    "smoothings": {
+        "type": "array", "items": {"type": "string", "enum": [*P.SMOOTHING.choices, "all"]},
+        "maxItems": len(P.SMOOTHING.choices), "default": [],
+        "description": "expert-smooth once per smoothing mode listed (rows expert-smooth:MODE; "
+                       "[\"all\"]: every mode); none: once, with the options' smoothing",
     },
 }  # fmt: skip
 SWEEP_FIELDS = {
@@ -123,15 +129,24 @@ def _compare(data: dict[str, Any]) -> dict[str, Any]:
         raise ApiError(
             422, [f"trajectory_points: a whole number from 0 to {MAX_TRAJECTORY_POINTS}"]
         )
-    result = runs.compare(options, table, target)  # a ParameterError is a 422 naming its field
+    smoothings = data.get("smoothings") or []
+    if not isinstance(smoothings, list) or len(smoothings) > len(P.SMOOTHING.choices):
+        n = len(P.SMOOTHING.choices)
+        modes_text = P.SMOOTHING.bounds_text()
+        raise ApiError(422, [f"smoothings: a list of at most {n} modes ({modes_text}), or all"])
+    modes = runs.check_smoothings(smoothings)  # a ParameterError is a 422 naming its field
+    result = runs.compare(options, table, target, modes)
+    trajectories = runs.trajectories(result.cases, points, MAX_TRAJECTORY_PERIODS, result.labels)
     return {
         "scenario": target.name,
         "seed": options.seed,
         "duration_s": result.cases[0].duration_s,
         "kb_name": doc.name,
+        "smoothing": options.smoothing,
+        "smoothings": modes,
         "metrics": result.metrics,
         "diverged": result.diverged,
-        "trajectories": runs.trajectories(result.cases, points, MAX_TRAJECTORY_PERIODS),
+        "trajectories": trajectories,
     }
 
 
@@ -147,7 +162,8 @@ def _sweep(data: dict[str, Any]) -> dict[str, Any]:
 
 @router.post(
     "/compare",
-    summary="pid, expert and expert-smooth on one scenario, as `expertpid compare --json`",
+    summary="pid, expert and expert-smooth (once per smoothing asked) on one scenario, as "
+    "`expertpid compare --json`",
     openapi_extra={"requestBody": _options_schema(COMPARE_FIELDS)},
     dependencies=[CHECK_RATE],
 )
