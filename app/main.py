@@ -160,13 +160,21 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             )
             app.state.tune_jobs = tune_jobs
             await to_thread.run_sync(warm_up, settings.live_dt_s)
+            make_view = scene_view_factory() if settings.scene_view else None
+            view_host = None
+            if make_view is not None and settings.view_process:
+                from app.live.viewhost import ViewHost
+
+                view_host = ViewHost(make_view, 1.0 / settings.telemetry_hz)
+                make_view = view_host.make_view
+            app.state.view_host = view_host
             manager = SessionManager(
                 settings.live_dt_s,
                 max_sessions=settings.max_sessions,
                 idle_s=settings.session_idle_s,
                 telemetry_hz=settings.telemetry_hz,
                 log_minutes=settings.log_minutes,
-                make_view=scene_view_factory() if settings.scene_view else None,
+                make_view=make_view,
                 max_upload_bytes=settings.max_body_bytes,
                 new_id=make_id(settings),
             )
@@ -212,6 +220,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 loop.stop()
                 manager.close_all()
                 app.state.downloads.close()
+                if view_host is not None:
+                    view_host.close()
         finally:
             jobs = getattr(app.state, "tune_jobs", None)
             if jobs is not None:

@@ -154,6 +154,11 @@ class Settings(BaseSettings):
     scene_view: bool = Field(
         True, description="serve each session's viser 3D view (off in tests unless asked)"
     )
+    view_process: bool = Field(
+        True,
+        description="draw the 3D views in a process of their own (off: in the server's "
+        "process, where their drawing shares the interpreter lock with the tick)",
+    )
 
     # --- teaching: access, limits per client, exercises (app/access.py, app/exercises.py) ---
     instructor_token: SecretStr | None = Field(

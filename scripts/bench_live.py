@@ -216,6 +216,11 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def passed_on(*names: str) -> dict[str, str]:
+    """Settings of the environment passed on to the server (the others are the bench's)."""
+    return {n: os.environ[n] for n in names if n in os.environ}
+
+
 def _soak(minutes: float, attack: bool, as_json: bool) -> int:
     from bench_live_soak import print_soak, soak
 
@@ -224,7 +229,8 @@ def _soak(minutes: float, attack: bool, as_json: bool) -> int:
         # per-client quotas: the 60 sessions stand for 60 students); the attacker has none.
         server = Server(0.02, Path(tmp), EXPERTPID_SCENE_VIEW="true",
                         EXPERTPID_MAX_SESSIONS="128",
-                        EXPERTPID_INSTRUCTOR_TOKEN="bench-live-instructor")  # fmt: skip
+                        EXPERTPID_INSTRUCTOR_TOKEN="bench-live-instructor",
+                        **passed_on("EXPERTPID_VIEW_PROCESS"))  # fmt: skip
         try:
             report = soak(server, minutes, attack)
         finally:

@@ -53,6 +53,38 @@ def rss_mb(pid: int) -> float:
     return float("nan")
 
 
+def children(pid: int) -> list[int]:
+    """The server's child processes (the 3D views' host, the run-log builders)."""
+    out: list[int] = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        text = (task / "children").read_text().split()
+        out.extend(int(c) for c in text)
+    return out
+
+
+def children_figures(pid: int) -> tuple[float, float]:
+    """RSS [MB] and CPU time [s] of the server's children, summed (those gone are left out)."""
+    from bench_live import _cpu_s
+
+    rss, cpu = 0.0, 0.0
+    for c in children(pid):
+        try:
+            rss, cpu = rss + rss_mb(c), cpu + _cpu_s(c)
+        except OSError:
+            continue
+    return rss, cpu
+
+
+def log_mb(server: Any) -> float:
+    """What the victims' run logs hold [MB]: whole chunks of rows (app.live.runlog), the
+    memory that grows by design until each log keeps its EXPERTPID_LOG_MINUTES."""
+    from app.live.runlog import CHUNK_ROWS, N_LOG
+
+    rows = [server.http.get(f"/api/sessions/{s}").json()["log"]["rows"] for s in server.sessions]
+    chunks = sum(-(-int(r) // CHUNK_ROWS) for r in rows)
+    return chunks * CHUNK_ROWS * N_LOG * 8 / 2**20
+
+
 # --- viser's wire format (what a browser sends and reads) ------------------------------------
 
 
@@ -348,13 +380,15 @@ def soak(server: Any, minutes: float, attack: bool) -> dict[str, Any]:
         reports = ctx.Queue()
         proc = ctx.Process(target=attacker, args=(server.url, server.sessions, until, reports))
         proc.start()
-    rss0, cpu0 = rss_mb(server.proc.pid), None
+    rss0, log0, cpu0 = rss_mb(server.proc.pid), log_mb(server), None
+    kids0: tuple[float, float] | None = None
     from bench_live import _cpu_s
 
     def cpu_at_start() -> None:
-        nonlocal cpu0
+        nonlocal cpu0, kids0
         time.sleep(max(0.0, start - time.time()))
         cpu0 = _cpu_s(server.proc.pid)
+        kids0 = children_figures(server.proc.pid)
 
     import threading
 
@@ -362,8 +396,10 @@ def soak(server: Any, minutes: float, attack: bool) -> dict[str, Any]:
     at_start.start()
     out = _victims(server.url, server.sessions, start, until)
     at_start.join()
-    assert cpu0 is not None
+    assert cpu0 is not None and kids0 is not None
+    kids = children_figures(server.proc.pid)
     cpu = (_cpu_s(server.proc.pid) - cpu0) / (time.time() - start)
+    kids_cpu = max(0.0, kids[1] - kids0[1]) / (time.time() - start)
     stats = server.http.get("/api/live/stats", params={"window_s": minutes * 60.0}).json()
     attacks: list[str] = []
     if proc is not None:
@@ -375,6 +411,9 @@ def soak(server: Any, minutes: float, attack: bool) -> dict[str, Any]:
     return {**out, "minutes": minutes, "attack": attack, "lateness_ms": stats["lateness_ms"],
             "ticks": stats["window"]["ticks"], "missed": stats["window"]["missed"],
             "rss_mb_start": rss0, "rss_mb_end": rss_mb(server.proc.pid), "cpu_cores": cpu,
+            "log_mb_start": log0, "log_mb_end": log_mb(server),
+            "children_rss_mb_start": kids0[0], "children_rss_mb_end": kids[0],
+            "children_cpu_cores": kids_cpu,
             "publisher": stats["publisher"], "downloads": stats["downloads"],
             "load_average_1min": os.getloadavg()[0], "attacks": attacks}  # fmt: skip
 
@@ -400,6 +439,18 @@ def print_soak(r: dict[str, Any]) -> None:
     print(
         f"  server RSS {r['rss_mb_start']:.0f} -> {r['rss_mb_end']:.0f} MB, CPU "
         f"{r['cpu_cores']:.2f} cores; machine load {r['load_average_1min']:.1f}"
+    )
+    grown = r["rss_mb_end"] - r["rss_mb_start"]
+    logs = r["log_mb_end"] - r["log_mb_start"]
+    print(
+        f"  of the RSS growth ({grown:.0f} MB), the victims' run logs {logs:.0f} MB "
+        f"({r['log_mb_start']:.0f} -> {r['log_mb_end']:.0f} MB; they grow until each keeps "
+        f"EXPERTPID_LOG_MINUTES), the rest {grown - logs:.0f} MB"
+    )
+    print(
+        f"  child processes (3D views' host, run-log builders): RSS "
+        f"{r['children_rss_mb_start']:.0f} -> {r['children_rss_mb_end']:.0f} MB, CPU "
+        f"{r['children_cpu_cores']:.2f} cores"
     )
     print(f"  publisher {r['publisher']}; downloads {r['downloads']}")
     for a in r["attacks"]:

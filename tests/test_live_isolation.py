@@ -125,7 +125,7 @@ def test_forty_watched_views_stuck_drawing_do_not_stop_the_ticks(
     StuckView.release.clear()
     StuckView.stuck.clear()
     try:
-        with LiveServer(tmp_path, scene_view=True) as srv, srv.client() as http:
+        with LiveServer(tmp_path, scene_view=True, view_process=False) as srv, srv.client() as http:
             sids = started(http, 40)
             without = tick_figures(http)
             for sid in sids:  # each session's page starts its view
@@ -376,21 +376,21 @@ def test_an_upload_that_never_completes_is_cut_and_its_buffer_freed(
         [sid] = started(http, 1)
         assert http.get(f"/viser/{sid}/").status_code == 200
         feeder = srv.manager.sessions[sid].view
-        gui = feeder.view._server.gui  # viser's own buffer of uploads in flight
+        view = feeder.view  # viser's own buffer of uploads in flight: view.uploads_buffered
         client = WireClient(f"{srv.ws_url}/viser/{sid}")
         content = b"t,x,y\n" + b"0,1,0\n" * 150_000  # 900 kB: two parts, one sent
         upload(client, content, parts=1)
-        wait_until(lambda: len(gui._current_file_upload_states) == 1, "viser to buffer part 1")
+        wait_until(lambda: view.uploads_buffered == 1, "viser to buffer part 1")
         client._thread.join(15)
         assert not client._thread.is_alive(), "the stalled upload's socket was not closed"
         assert client.ws.close_code == 1008
-        wait_until(lambda: gui._current_file_upload_states == {}, "viser to free the buffer")
+        wait_until(lambda: view.uploads_buffered == 0, "viser to free the buffer")
         # A client that sends more than it declared is cut too.
         liar = WireClient(f"{srv.ws_url}/viser/{sid}")
         upload(liar, b"t,x,y\n0,1,0\n" * 100, declared=10, transfer="t3")
         liar._thread.join(15)
         assert liar.ws.close_code == 1009
-        wait_until(lambda: gui._current_file_upload_states == {}, "viser to free the buffer")
+        wait_until(lambda: view.uploads_buffered == 0, "viser to free the buffer")
         assert parses == []
         assert srv.app.state.upload_budget.in_flight == 0  # the proxy's count is given back
         with pytest.raises(ConnectionClosed):

@@ -52,4 +52,4 @@ def test_the_view_follows_the_session_and_its_commands_reach_it(tmp_path: Path) 
             browser.close()
         assert http.delete(f"/api/sessions/{sid}").status_code == 204
         # the session's viser server is stopped with it
-        wait_until(lambda: view._server is None, "the view to stop")
+        wait_until(lambda: not view.running, "the view to stop")

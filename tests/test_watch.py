@@ -30,7 +30,7 @@ def test_the_watch_connection_cannot_start_pause_or_reset(tmp_path: Path) -> Non
         watch = WireClient(f"{srv.ws_url}/viser/{sid}/watch")
         student = WireClient(f"{srv.ws_url}/viser/{sid}")
         try:
-            wait_until(lambda: len(view._server.get_clients()) == 2, "both viewers to count")
+            wait_until(lambda: len(view.camera_states()) == 2, "both viewers to count")
 
             def everything_from_the_watch() -> None:
                 # The panel's own controls (the session's Start, Pause and Reset are on the
@@ -56,8 +56,8 @@ def test_the_watch_connection_cannot_start_pause_or_reset(tmp_path: Path) -> Non
                     wxyz=(1.0, 0.0, 0.0, 0.0), position=(x, 0.0, 9.0), fov=1.0, near=0.01,
                     far=100.0, image_height=480, image_width=640, look_at=(0.0, 0.0, 0.0),
                     up_direction=(0.0, 0.0, 1.0)))  # fmt: skip
-                wait_until(lambda: any(abs(c.camera.position[0] - x) < 1e-9 for c in
-                                       view._server.get_clients().values()),
+                wait_until(lambda: any(abs(c["position"][0] - x) < 1e-9
+                                       for c in view.camera_states()),
                            "the watch's camera")  # fmt: skip
 
             def state() -> dict:
@@ -80,10 +80,13 @@ def test_the_watch_connection_cannot_start_pause_or_reset(tmp_path: Path) -> Non
             send_message(student.ws, msgs.TransformControlsDragStartMessage(name="/uav"))
             send_message(student.ws, msgs.TransformControlsUpdateMessage(
                 name="/uav", wxyz=(1.0, 0.0, 0.0, 0.0), position=(-2.0, 1.5, 1.0)))  # fmt: skip
-            wait_until(lambda: srv.manager.sessions[sid].settings.held is not None,
-                       "the student's drag")  # fmt: skip
-            held = srv.manager.sessions[sid].settings.held
-            assert held is not None and abs(held[0] + 2.0) < 1e-6 and abs(held[1] - 1.5) < 1e-6
+
+            def dragged_to_the_marker() -> bool:
+                # The drag's start holds the UAV where it was, its update where it is put.
+                held = srv.manager.sessions[sid].settings.held
+                return held is not None and abs(held[0] + 2.0) < 1e-6 and abs(held[1] - 1.5) < 1e-6
+
+            wait_until(dragged_to_the_marker, "the student's drag")
             after = state()
             assert after["state"] == "running"
             assert after["t"] >= before["t"]  # not reset to 0

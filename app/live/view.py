@@ -314,6 +314,17 @@ class SceneView:
                 server.stop()
 
     @property
+    def running(self) -> bool:
+        """Whether its viser server is serving (between start() and stop())."""
+        return self._server is not None
+
+    @property
+    def uploads_buffered(self) -> int:
+        """Uploads viser holds in its buffer now (parts received, not yet complete)."""
+        server = self._server
+        return 0 if server is None else len(server.gui._current_file_upload_states)
+
+    @property
     def has_clients(self) -> bool:
         """Whether a browser is connected to this session's scene (viser counts one from its
         first camera report, a moment after its websocket opens)."""

@@ -224,8 +224,11 @@ class Views:
                 self.started += 1
             finally:
                 self._starts.release()
-            feeder = ViewFeeder(view, self.period_s, self.budget)
-            feeder.start()
+            if hasattr(view, "offer"):  # fed by itself (app.live.viewhost.RemoteView)
+                feeder = view
+            else:
+                feeder = ViewFeeder(view, self.period_s, self.budget)
+                feeder.start()
             feeder.offer_rules(rec.settings.kb)
             feeder.offer_settings(rec.settings)
             rec.view = feeder
