@@ -126,6 +126,9 @@ def build_parser() -> argparse.ArgumentParser:
     from app.tune.command import add_parser as add_tune_parser
 
     add_tune_parser(sub, add_run_options, whole)
+    from app.check_command import add_parser as add_check_parser
+
+    add_check_parser(sub)
     add_scenarios_parser(sub)
     from app.ros2.cli import add_parsers as add_ros2_parsers
 

@@ -16,7 +16,7 @@ from fastapi import APIRouter, FastAPI
 from pydantic import BaseModel
 
 from app.access import announce_mode
-from app.api import compare, exercises, health, kbs, meta, sessions, tune, whoami
+from app.api import compare, exercises, health, kb_check, kbs, meta, sessions, tune, whoami
 from app.clients import ClientIdentity, ClientIds, Holdings, announce_ids
 from app.csp import policy_for
 from app.errors import StrictJSONResponse, install_error_handlers
@@ -234,6 +234,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(meta.router)
     app.include_router(whoami.router)
     app.include_router(kbs.router)
+    app.include_router(kb_check.router)
     app.include_router(sessions.router)
     app.include_router(sessions.stats_router)
     app.include_router(exercises.router)
