@@ -99,6 +99,43 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("--json", action="store_true")
     sweep.set_defaults(handler=_sweep)
 
+    study = sub.add_parser(
+        "study",
+        help="every controller and smoothing on the same cases, intervals over seeds",
+        description="Every controller (and, for one that takes a smoothing, every smoothing) "
+        "on each scenario and seed, in one batch: the paper's four metrics and the jumps, "
+        "with 95%% Student t intervals over seeds and paired differences against "
+        "expert-smooth. Prints the Markdown tables; --out writes them with CSV, JSON and an "
+        "SVG plot.",
+    )
+    add_run_options(study, exclude=("scenario", "controller", "smoothing", "seed"))
+    study.add_argument(
+        "--scenarios",
+        default="rear,random",
+        metavar="NAME,..",
+        help="scenarios, as --scenario of run takes them (default rear,random)",
+    )
+    study.add_argument(
+        "--topic", metavar="TOPIC", help="with a ROS 2 bag among the scenarios: its pose topic"
+    )
+    study.add_argument(
+        "--seeds", default="0-9", metavar="A-B,C,..", help="seeds: ranges and values (default 0-9)"
+    )
+    study.add_argument(
+        "--controllers",
+        metavar="NAME,..",
+        help="controllers (default: all, " + ", ".join(_choices("controller")) + ")",
+    )
+    study.add_argument(
+        "--smoothings",
+        metavar="NAME,..",
+        help="smoothings of a controller that takes one "
+        "(default: all, " + ", ".join(_choices("smoothing")) + ")",
+    )
+    study.add_argument("--out", metavar="DIR", help="write study.md, .csv, .json and .svg here")
+    study.add_argument("--json", action="store_true", help="print the study as JSON")
+    study.set_defaults(handler=_study)
+
     bench = sub.add_parser("bench", help="throughput of the batch engine and the single path")
     bench.add_argument(
         "--scenarios",
@@ -149,18 +186,25 @@ def _parsers(parser: argparse.ArgumentParser) -> list[argparse.ArgumentParser]:
 def _inputs(args: argparse.Namespace, options: RunOptions) -> tuple[Any, Any]:
     """The rule table (--kb, or Table 1) and the target, or a CliError naming the file and
     the problem."""
-    import kb
     from app.runs import file_target
     from sim.target import ScenarioError
+
+    table = _kb_table(args)
+    try:
+        return table, file_target(options.scenario, options.seed, args.topic)
+    except ScenarioError as exc:
+        raise CliError(str(exc)) from None
+
+
+def _kb_table(args: argparse.Namespace) -> Any:
+    """The rule table of --kb (or Table 1), or a CliError naming the file and the problem."""
+    import kb
 
     try:
         doc = kb.load_document(args.kb) if args.kb else kb.default_document()
     except kb.KnowledgeBaseError as exc:
         raise CliError(str(exc)) from None
-    try:
-        return doc.to_table(), file_target(options.scenario, options.seed, args.topic)
-    except ScenarioError as exc:
-        raise CliError(str(exc)) from None
+    return doc.to_table()
 
 
 def _cli_errors(work: Any) -> Any:
@@ -285,6 +329,51 @@ def _sweep(args: argparse.Namespace) -> int:
     speeds = _value_list(args.speeds, "--speeds", "speed_max_m_s")
     rows = _cli_errors(lambda: runs.sweep(options, table, target, scales, speeds))
     print(_dumps(rows) if args.json else format_sweep(rows))
+    return 0
+
+
+def _choices(name: str) -> tuple[str, ...]:
+    from sim.params import PARAMS
+
+    return PARAMS[name].choices
+
+
+def _study(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from app import runs
+    from app import study as S
+    from sim.params import PARAMS
+    from sim.target import ScenarioError
+
+    def flag_error(exc: ParameterError) -> CliError:
+        return CliError(f"--{exc.field}: {exc.message}")
+
+    try:
+        scenarios = S.parse_scenarios(args.scenarios)
+        seeds = S.parse_seeds(args.seeds)
+        controllers = S.parse_names(args.controllers, PARAMS["controller"], "controllers")
+        smoothings = S.parse_names(args.smoothings, PARAMS["smoothing"], "smoothings")
+    except ParameterError as exc:
+        raise flag_error(exc) from None
+    options = run_options(args)
+    table = _kb_table(args)
+    try:
+        result = runs.study(options, table, scenarios, seeds, controllers, smoothings,
+                            args.topic)  # fmt: skip
+    except ScenarioError as exc:
+        raise CliError(f"--scenarios: {exc}") from None
+    except ParameterError as exc:
+        if exc.field == "seeds":
+            raise flag_error(exc) from None
+        raise CliError(parameter_message(exc)) from None
+    if args.out:
+        try:
+            for path in S.write_outputs(result, Path(args.out)):
+                print(f"wrote {path}", file=sys.stderr)
+        except OSError as exc:
+            raise CliError(f"--out: cannot write {exc.filename}: {exc.strerror}") from None
+    print(_dumps(result.to_dict()) if args.json else S.format_markdown(result))
     return 0
 
 

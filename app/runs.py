@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 from pydantic import ValidationError
 
+from app import study as S
 from app.flights import MAX_FLIGHT_FILE_BYTES, resolve_scenario
 from app.options import RunOptions, check_periods
 from app.sweep import direction
@@ -26,7 +27,7 @@ from sim import layout as L
 from sim.controllers import CONTROLLER_NAMES
 from sim.engine import Batch, Case
 from sim.expert import RuleTable
-from sim.params import ParameterError
+from sim.params import SMOOTHING, ParameterError
 from sim.scenarios import build_case
 from sim.target import BUILTIN, TargetSpec, is_named, parse_trajectory_csv, resolve
 
@@ -41,6 +42,7 @@ __all__ = [
     "file_target",
     "json_metrics",
     "run",
+    "study",
     "sweep",
     "sweep_values",
     "text_target",
@@ -221,6 +223,87 @@ def sweep(options: RunOptions, table: RuleTable, target: TargetSpec, scales: lis
         out.append({"command_scale": k, "speed_max_m_s": v, "holds": direction(m),
                     "metrics": m})  # fmt: skip
     return out
+
+
+def study(
+    options: RunOptions,
+    table: RuleTable,
+    scenarios: list[str],
+    seeds: list[int],
+    controllers: list[str],
+    smoothings: list[str],
+    topic: str | None = None,
+) -> S.StudyResult:
+    """`expertpid study` (app.study): every variant (a controller, or a controller that takes
+    a smoothing with each smoothing) on every scenario and seed, the cases built from the
+    options as `run` builds them and run in ONE batch; intervals over seeds. Bounded before
+    it runs: ParameterError naming seeds (too many cases or robot-periods), or the run
+    option the engine refuses; ScenarioError for a scenario that is none."""
+
+    def options_for(scenario: str, seed: int, controller: str, smoothing: str) -> RunOptions:
+        values = {**options.model_dump(exclude_unset=True), "scenario": scenario, "seed": seed,
+                  "controller": controller, "smoothing": smoothing}  # fmt: skip
+        return RunOptions.model_validate(values)
+
+    targets: dict[tuple[str, int], TargetSpec] = {}
+
+    def case(scenario: str, seed: int, controller: str, smoothing: str) -> Case:
+        o = options_for(scenario, seed, controller, smoothing)
+        key = (scenario, seed if is_named(scenario) else 0)  # a recording is read once
+        if key not in targets:
+            targets[key] = file_target(scenario, seed, topic)
+        return case_for(o, table, targets[key])
+
+    # The variants: a controller whose spec carries the smoothing asked for takes smoothings.
+    variants: list[S.Variant] = []
+    first = scenarios[0], seeds[0]
+    for c in controllers:
+        takes = bool(smoothings) and all(
+            case(*first, c, s).controller.smoothing.mode == s for s in smoothings
+        )
+        variants += [S.Variant(c, s) for s in smoothings] if takes else [S.Variant(c)]
+    n_cases = len(scenarios) * len(seeds) * len(variants)
+    if n_cases > S.MAX_STUDY_CASES:
+        raise ParameterError(
+            "seeds",
+            f"{len(scenarios)} scenarios x {len(seeds)} seeds x {len(variants)} variants is "
+            f"{n_cases:,} runs; at most {S.MAX_STUDY_CASES:,} (fewer seeds, scenarios or "
+            "controllers)",
+        )
+    smoothing0 = smoothings[0] if smoothings else SMOOTHING.default
+    periods = {sc: int(case(sc, seeds[0], controllers[0], smoothing0).n_steps or 0)
+               for sc in scenarios}  # fmt: skip
+    work = sum(periods.values()) * len(seeds) * len(variants)
+    if work > S.MAX_STUDY_PERIODS:
+        raise ParameterError(
+            "seeds",
+            f"{n_cases:,} runs of {', '.join(f'{p:,}' for p in periods.values())} control "
+            f"periods is {work:,} robot-periods; at most {S.MAX_STUDY_PERIODS:,} (fewer seeds "
+            "or variants, a shorter duration_s or a longer dt_s)",
+        )
+    keys = [(sc, seed, v) for sc in scenarios for seed in seeds for v in variants]
+    cases = [case(sc, seed, v.controller, v.smoothing or smoothing0) for sc, seed, v in keys]
+    metrics = Batch(cases).run()
+    runs_out = []
+    for (sc, seed, v), m in zip(keys, metrics, strict=True):
+        clean, _ = json_metrics(m.to_dict(), v.label)
+        runs_out.append({"scenario": sc, "seed": seed, "variant": v.label,
+                         "controller": v.controller, "smoothing": v.smoothing,
+                         "metrics": clean})  # fmt: skip
+    seed_free = [sc for sc in scenarios if len(seeds) > 1 and _seed_free(cases, keys, sc)]
+    arguments = {"scenarios": scenarios, "seeds": seeds, "controllers": controllers,
+                 "smoothings": smoothings,
+                 "options": options.model_dump(mode="json", exclude_unset=True)}  # fmt: skip
+    return S.summarize(arguments, scenarios, seeds, variants, runs_out, seed_free)
+
+
+def _seed_free(cases: list[Case], keys: list[tuple[str, int, Any]], scenario: str) -> bool:
+    """Whether the scenario's runs are the same whatever the seed: the same flight, and no
+    noise the seed would draw."""
+    mine = [c for c, k in zip(cases, keys, strict=True) if k[0] == scenario]
+    noise = mine[0].noise
+    noisy = noise.pose_std_m > 0 or noise.yaw_std_deg > 0 or noise.floor_std > 0
+    return not noisy and len({(c.target.name, c.target.params) for c in mine}) == 1
 
 
 def trajectories(cases: list[Case], points: int, max_periods: int) -> dict[str, Any]:
