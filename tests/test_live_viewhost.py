@@ -18,8 +18,6 @@ from live_support import LiveServer
 from test_live_isolation import advancing, frames_flow, healthy, not_slower, started, tick_figures
 from test_view import WireClient, send_message, wait_until
 
-pytestmark = pytest.mark.slow
-
 
 def ugv_positions(client: WireClient) -> list[tuple[float, float]]:
     return [
@@ -29,6 +27,7 @@ def ugv_positions(client: WireClient) -> list[tuple[float, float]]:
     ]
 
 
+@pytest.mark.slow
 def test_a_view_in_the_host_process_shows_the_sessions_poses_and_passes_a_drag_back(
     tmp_path: Path,
 ) -> None:
@@ -65,6 +64,7 @@ def test_a_view_in_the_host_process_shows_the_sessions_poses_and_passes_a_drag_b
     assert not Path(f"/proc/{pid}").exists(), "the host process outlived the server"
 
 
+@pytest.mark.slow
 def test_a_host_that_cannot_draw_leaves_the_ticks_and_telemetry_as_they_were(
     tmp_path: Path,
 ) -> None:
@@ -96,3 +96,49 @@ def test_a_host_that_cannot_draw_leaves_the_ticks_and_telemetry_as_they_were(
         finally:
             for b in browsers:
                 b.close()
+
+
+def _frame(i: int) -> dict:
+    return {"t": 0.02 * i, "ugv": {"x": float(i), "y": 0.0, "yaw": 0.0},
+            "uav": {"x": 1.0, "y": 1.0, "z": 1.5}, "reference": {"x": 1.0, "y": 1.0},
+            "rule": {"index": 0, "name": "r"}, "e_l": 1.0, "e_a": 0.1, "state": "running",
+            "metrics": {"not": "sent"}}  # fmt: skip
+
+
+@pytest.mark.parametrize("frames", [400])
+def test_frames_offered_while_the_host_is_stopped_replace_each_other(frames: int) -> None:
+    """Not slow: one host, one real view, a wire client on its viser port."""
+    from app.live.view import SceneView
+    from app.live.viewhost import ViewHost
+
+    host = ViewHost(SceneView, 1.0 / 30.0)
+    try:
+        view = host.make_view("s1", lambda name, args: None)
+        client = WireClient(f"ws://127.0.0.1:{view.start()}")
+        try:
+            wait_until(lambda: view.has_clients, "the client to count")
+            view.offer(_frame(1))  # (a pose at the origin is no change: not sent)
+            client.wait_for(lambda m: m["type"] == "SetPositionMessage" and m["name"] == "/ugv")
+            os.kill(host.pid, signal.SIGSTOP)
+            try:
+                for i in range(2, frames + 2):
+                    view.offer(_frame(i))  # never waits for the host
+                    time.sleep(0.001)
+            finally:
+                os.kill(host.pid, signal.SIGCONT)
+            client.wait_for(lambda m: m["type"] == "SetPositionMessage" and m["name"] == "/ugv"
+                            and m["position"][0] == float(frames + 1))  # fmt: skip
+            shown = {x for x, _ in ugv_positions(client)}
+            # Frames replaced in their slot, or in the host's feeder, were never drawn: the
+            # stopped host got the newest few, not a queue of all of them.
+            assert view.offered == frames + 1
+            assert view.dropped + view.drawn == view.offered
+            assert len(shown) < frames / 4, sorted(shown)
+        finally:
+            client.close()
+        view.stop()
+        wait_until(lambda: host.query("s1", "running") is None, "the view to stop in the host")
+    finally:
+        pid = host.pid
+        host.close()
+    assert pid is not None and not Path(f"/proc/{pid}").exists()

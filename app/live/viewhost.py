@@ -306,7 +306,7 @@ class ViewHost:
         while True:
             try:
                 batch = conn.recv()
-            except (EOFError, OSError):
+            except (EOFError, OSError, TypeError):  # TypeError: closed while it waited
                 break
             for message in batch:
                 try:
