@@ -439,6 +439,7 @@ def plot_svg(result: StudyResult, path: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
 
     ncol = 4
     nrow = len(result.scenarios) * math.ceil(len(STUDY_METRICS) / ncol)
@@ -454,6 +455,10 @@ def plot_svg(result: StudyResult, path: Path) -> None:
         high = np.array([np.nan if i.high is None else i.high for i in ints])
         err = np.vstack([np.nan_to_num(mean - low), np.nan_to_num(high - mean)])
         ax.errorbar(mean, ys, xerr=err, fmt="o", ms=3, capsize=2, lw=1)
+        if not np.isfinite(mean).any():
+            ax.text(0.5, 0.5, "no run has the value", transform=ax.transAxes, ha="center",
+                    fontsize=7, color="grey")  # fmt: skip
+        ax.xaxis.set_major_locator(MaxNLocator(4))
         ref = result.reference
         if ref is not None and ref.label in labels:
             ref_mean = mean[labels.index(ref.label)]
