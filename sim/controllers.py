@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from sim import layout as L
 from sim import params as P
 from sim.expert import RuleTable, check_band_widths
+from sim.fuzzy import TNORMS
 
 Gains6 = tuple[float, float, float, float, float, float]
 
@@ -42,6 +43,26 @@ class Smoothing:
     window_s: float = P.WINDOW.default
 
 
+@dataclass(frozen=True)
+class FuzzyScheduler:
+    """The fuzzy gain scheduler of `fuzzy-pid` (sim.fuzzy): the transitions' widths on e_l and
+    |e_a|, each a fraction in (0, 1] of the widest that keeps them apart, and the t-norm of a
+    rule's AND ("product" or "min")."""
+
+    overlap_l: float = P.FUZZY_OVERLAP_L.default
+    overlap_a: float = P.FUZZY_OVERLAP_A.default
+    tnorm: str = P.FUZZY_TNORM.default
+
+    def validate(self) -> None:
+        P.FUZZY_OVERLAP_L.check(self.overlap_l)
+        P.FUZZY_OVERLAP_A.check(self.overlap_a)
+        P.FUZZY_TNORM.check(self.tnorm)
+
+    @property
+    def tnorm_code(self) -> int:
+        return TNORMS.index(self.tnorm)
+
+
 @dataclass(frozen=True, eq=False)
 class ControllerSpec:
     """What the kernel needs to run one controller.
@@ -57,6 +78,7 @@ class ControllerSpec:
     smoothing: Smoothing = field(default_factory=lambda: Smoothing(mode="none"))
     derivative_tau_s: float = P.DERIVATIVE_TAU.default
     arrival_radius_m: float = P.ARRIVAL_RADIUS.default
+    fuzzy: FuzzyScheduler = field(default_factory=FuzzyScheduler)
 
     def validate(self) -> None:
         """Raise ParameterError naming the run option that is outside its bounds. Every
@@ -65,6 +87,7 @@ class ControllerSpec:
         P.PID_GAINS.check(self.gains)
         P.DERIVATIVE_TAU.check(self.derivative_tau_s)
         P.ARRIVAL_RADIUS.check(self.arrival_radius_m)
+        self.fuzzy.validate()
         sm = self.smoothing
         if sm.mode not in (*SMOOTHING_MODES, "none"):
             raise P.ParameterError("smoothing", f"{sm.mode!r}: use error or time")
@@ -95,6 +118,14 @@ def expert_smooth(
     table: RuleTable, smoothing: Smoothing | None = None, arrival_radius_m: float = 0.0
 ) -> ControllerSpec:
     return ControllerSpec("expert-smooth", L.CTRL_EXPERT, table, smoothing=smoothing or Smoothing(),
+                          arrival_radius_m=arrival_radius_m)  # fmt: skip
+
+
+def fuzzy_pid(
+    table: RuleTable, fuzzy: FuzzyScheduler | None = None, arrival_radius_m: float = 0.0
+) -> ControllerSpec:
+    """The PID whose gains are the knowledge base read fuzzily (sim.fuzzy), no smoothing."""
+    return ControllerSpec("fuzzy-pid", L.CTRL_FUZZY, table, fuzzy=fuzzy or FuzzyScheduler(),
                           arrival_radius_m=arrival_radius_m)  # fmt: skip
 
 

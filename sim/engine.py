@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from sim import fuzzy
 from sim import layout as L
 from sim import params as P
 from sim.controllers import ControllerSpec
@@ -171,6 +172,9 @@ def pack_case(fp: np.ndarray, ip: np.ndarray, c: Case) -> None:
     fp[L.P_HEAD_VMIN] = c.metrics.heading_speed_min_m_s
     fp[L.P_ARRIVE] = ctl.arrival_radius_m
     fp[L.P_TGT0 : L.P_TGT0 + len(c.target.params)] = c.target.params
+    fp[fuzzy.P_FZ_OVERLAP_L] = ctl.fuzzy.overlap_l
+    fp[fuzzy.P_FZ_OVERLAP_A] = ctl.fuzzy.overlap_a
+    fp[fuzzy.P_FZ_TNORM] = ctl.fuzzy.tnorm_code
     ip[:] = 0
     ip[L.I_CTRL] = ctl.kind
     ip[L.I_SMOOTH] = ctl.smoothing_code

@@ -57,6 +57,7 @@ from sim.expert import (
     time_smooth,
     wrap_angle,
 )
+from sim.fuzzy import P_FZ_OVERLAP_A, P_FZ_OVERLAP_L, P_FZ_TNORM, fuzzy_gains
 from sim.noise import STREAM_FLOOR, STREAM_POSE, STREAM_TARGET, STREAM_YAW, normal_pair
 from sim.pid import Period, PidGains, pid_step
 from sim.target import Recorded, target_track
@@ -372,6 +373,9 @@ def _gains(world, q, p, errors, half, g, cub):  # fmt: skip
     rules = RuleArrays(world.kb_dthr[kb], world.kb_dabove[kb], world.kb_nd[kb],
                        world.kb_athr[kb], world.kb_aabove[kb], world.kb_na[kb],
                        world.kb_gains[kb])  # fmt: skip
+    if q[L.I_CTRL] == L.CTRL_FUZZY:
+        return fuzzy_gains(errors[0], errors[1], rules, (p[P_FZ_OVERLAP_L], p[P_FZ_OVERLAP_A]),
+                           int(p[P_FZ_TNORM]), g, cub)  # fmt: skip
     return blend_gains(errors[0], errors[1], rules, half[0], half[1], g, cub)
 
 

@@ -411,6 +411,35 @@ ANGLE_THRESHOLD = _p(
 )
 GAIN = _p("rules", "command units", None, "each gain of each rule", low=0.0, high=MAX_GAIN)
 
+# --- the fuzzy gain scheduler (sim.fuzzy): the knowledge base read fuzzily --------------
+FUZZY_OVERLAP_L = _p(
+    "fuzzy_overlap_l",
+    "",
+    0.5,
+    "fuzzy-pid: width of the e_l terms' transitions around each threshold, as a fraction of "
+    "the widest that keeps them apart (1: the terms overlap up to the middle of each interval)",
+    low=0.0,
+    high=1.0,
+    low_open=True,
+)
+FUZZY_OVERLAP_A = _p(
+    "fuzzy_overlap_a",
+    "",
+    0.5,
+    "fuzzy-pid: the same for the |e_a| terms",
+    low=0.0,
+    high=1.0,
+    low_open=True,
+)
+FUZZY_TNORM = _p(
+    "fuzzy_tnorm",
+    "",
+    "product",
+    "fuzzy-pid: the AND of a rule's two memberships (its firing strength)",
+    kind="choice",
+    choices=("product", "min"),
+)
+
 PARAMS: dict[str, Param] = {
     p.name: p
     for p in (
@@ -448,6 +477,9 @@ PARAMS: dict[str, Param] = {
         DISTANCE_THRESHOLD,
         ANGLE_THRESHOLD,
         GAIN,
+        FUZZY_OVERLAP_L,
+        FUZZY_OVERLAP_A,
+        FUZZY_TNORM,
     )
 }
 """Every parameter by its name."""
