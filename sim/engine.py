@@ -659,7 +659,11 @@ class GainEvaluator:
         [K, cols - 1] or None; pairs: bool [K, n_cases], the (candidate, case) pairs to run
         (None: all). Returns metrics [K, n_cases, len(METRIC_COLUMNS)] (None, and the pairs
         not run, as NaN). A pair's metrics do not depend on which other pairs run."""
-        gains = np.ascontiguousarray(gains, dtype=np.float64)
+        # Always a writable copy: numba compiles the kernel once per argument type, and a
+        # read-only array (a RuleTable's gains, as the reference's evaluation passes them) is
+        # another type, so one such call compiled the whole kernel a second time (minutes
+        # inside the first search of `tune` on a loaded machine).
+        gains = np.array(gains, dtype=np.float64, order="C", copy=True)
         rows, cols = self.shape
         if gains.ndim != 4 or gains.shape[1:] != (rows, cols, 6):
             raise ValueError(f"gains must have shape [K, {rows}, {cols}, 6]")
