@@ -87,6 +87,7 @@ BAD = [
     ({"validation": ["family:rear"], "validation_seeds": [-1]}, 422, "validation_seeds"),
     ({"harm": {"worse_pct": -5}}, 422, "harm.worse_pct"),
     ({"harm": {"jump_multiple": 0.5}}, 422, "harm.jump_multiple"),
+    ({"harm": {"scope": "seed"}}, 422, "harm.scope"),
     ({"scenarios": ["family:rear"], "seeds": 2, "validation": ["family:rear"],
       "validation_seeds": [1]}, 422, "validation"),
     ({"tail": "cvar", "tail_alpha": 0}, 422, "tail_alpha"),

@@ -13,7 +13,16 @@ import kb
 from app.cli import main
 from app.tune.check import Group, bootstrap, check
 from app.tune.fair import acquire, pid_table
-from app.tune.objective import FLOORS, PAPER_TERMS, TERMS, Harm, case_scores, case_terms, score
+from app.tune.objective import (
+    FLOORS,
+    PAPER_TERMS,
+    TERMS,
+    Harm,
+    case_scores,
+    case_terms,
+    family_groups,
+    score,
+)
 from app.tune.search import Candidate, LocalEvaluator, TuneSpec, _Search, split_cases, tune
 from sim.controllers import TRADITIONAL_GAINS
 from sim.engine import evaluate_gains, simulate
@@ -125,7 +134,7 @@ def test_do_no_harm_refuses_a_candidate_that_breaks_a_limit_on_one_validation_ca
     assert r.validation_objective < r.start_validation_objective  # it is better on the whole
     strict_pct, loose_pct, case = _one_case_limits(terms, ref)
     for pct, kept in ((strict_pct, "start"), (loose_pct, "candidate")):
-        harm = Harm(pct, 1000.0)
+        harm = Harm(pct, 1000.0, "case")
         broken = harm.excess(terms[None], ref)[0].max(axis=1) > 0
         assert broken.sum() == (1 if kept == "start" else 0) and (kept != "start" or broken[case])
         s = _Search(dataclasses.replace(SPEC, harm=harm), TABLE, LocalEvaluator, None, None)
@@ -145,20 +154,25 @@ def test_the_acquisition_keeps_a_table_within_the_limits_over_a_better_one_beyon
     r = tune(dataclasses.replace(SPEC, harm=harm, budget=30), TABLE, start=start)
     # The result says how far beyond the limits it is, as the limits measure it here.
     assert r.feasible is False and r.violation > 0
-    assert r.violation == pytest.approx(
-        harm.excess(validation_terms(SPEC, r.gains)[None], ref)[0].sum(), rel=1e-12)  # fmt: skip
+    groups = family_groups(r.validation_labels)
+    excess = harm.excess(validation_terms(SPEC, r.gains)[None], ref, groups)
+    assert r.violation == pytest.approx(excess[0].sum(), rel=1e-12)
     inside = dataclasses.replace(r, violation=0.0, validation_objective=0.95)
     beyond = dataclasses.replace(r, violation=0.3, validation_objective=0.80)
     assert min((beyond, inside), key=_key) is inside
 
 
-def test_with_do_no_harm_the_result_keeps_every_limit_on_every_validation_case(plain_result):
-    harm = Harm(5.0, 1.5)
+@pytest.mark.parametrize("scope", ["family", "case"])
+def test_with_do_no_harm_the_result_keeps_every_limit_on_validation(plain_result, scope):
+    harm = Harm(5.0, 1.5, scope)
     ref = validation_terms(SPEC, TABLE.gains)
-    assert not harm.feasible(validation_terms(SPEC, plain_result.gains)[None], ref)[0]
+    groups = family_groups(plain_result.validation_labels)
+    if scope == "case":  # the search without limits breaks one on a case (its family means
+        # are all better than Table 1's: tests/test_tune_harm.py has the family's refusals)
+        assert not harm.feasible(validation_terms(SPEC, plain_result.gains)[None], ref)[0]
     r = tune(dataclasses.replace(SPEC, harm=harm), TABLE)
     assert r.feasible is True
-    assert harm.feasible(validation_terms(SPEC, r.gains)[None], ref)[0]
+    assert harm.feasible(validation_terms(SPEC, r.gains)[None], ref, groups)[0]
     assert r.validation_objective <= r.start_validation_objective
 
 
@@ -217,6 +231,7 @@ def test_pairs_run_only_the_pairs_asked_for_and_change_nothing_else():
         (["--test-seeds", "5..2"], "--test-seeds: '5..2': the range ends before it starts"),
         (["--harm=-5,1.5"], "--harm: the percentage must be in [0, 1000] (got -5.0)"),
         (["--harm", "5,0.5"], "--harm: the jumps' multiple must be in [1, 1000]"),
+        (["--harm", "5,1.5,seed"], "--harm: 'seed': the scope is family"),
         (["--tail", "cvar:2"], "--tail: the share alpha must be in (0, 1]"),
         (["--tail-weight=-1"], "--tail-weight: must be in [0, 1]"),
         (["--smoothness=-0.1"], "--smoothness: must be in [0, 100]"),

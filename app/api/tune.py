@@ -79,12 +79,14 @@ class ObjectiveWeights(BaseModel):
 
 
 class HarmLimits(BaseModel):
-    """Do no harm (app.tune.objective.Harm): on every validation case no metric of the paper
-    more than worse_pct % worse than Table 1's, the jumps at most jump_multiple x."""
+    """Do no harm (app.tune.objective.Harm): on each validation family's mean (scope
+    `family`) or on every validation case (`case`) no metric of the paper more than worse_pct
+    % worse than Table 1's, the jumps at most jump_multiple x."""
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)
     worse_pct: float = Field(5.0, ge=0.0, le=1000.0)
     jump_multiple: float = Field(1.5, ge=1.0, le=1000.0)
+    scope: Literal["family", "case"] = "family"
 
 
 class TuneRequest(BaseModel):

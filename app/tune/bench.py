@@ -23,6 +23,7 @@ import numpy as np
 
 import kb
 from app.tune.cluster import DaskEvaluator
+from app.tune.command import DEFAULT_TRAIN, DEFAULT_VALIDATION_SEEDS, parse_seeds
 from app.tune.objective import Aggregate, Harm
 from app.tune.search import LocalEvaluator, Progress, TuneSpec, search_cases, tune
 from sim.engine import evaluate_gains
@@ -30,8 +31,8 @@ from sim.scenarios import RunSpec
 
 TARGET_SCENARIOS = ("rear", "line", "circle", "lateral", "random")
 TARGET_RANDOM_SEEDS = 16  # rear, line, circle, lateral once + 16 random seeds = 20 cases
-VALIDATION = ("family:rear", "family:lateral", "family:random", "family:steps", "family:jumps")
-VALIDATION_SEEDS = (100, 101)  # 10 validation cases of 30 s
+VALIDATION = DEFAULT_TRAIN  # tune's default validation: the seven training families
+VALIDATION_SEEDS = parse_seeds(DEFAULT_VALIDATION_SEEDS)  # seeds 100-109: 70 cases of 30 s
 
 
 def _load() -> str:
@@ -48,7 +49,8 @@ def _spec(budget: int, duration_s: float, seeds: int, popsize: int | None,
 def target_case(scale: float, popsize: int | None, client: Any = None,
                 validated: bool = False) -> dict[str, Any]:  # fmt: skip
     """The target case; `validated`: also the validation of `tune`'s default (each
-    generation's 3 best on 10 family flights of 30 s, do no harm, CVaR), no early stop."""
+    generation's 3 best on its 70 validation flights, here of 30 s; do no harm on the
+    families' means, CVaR, smoothness), no early stop."""
     table = kb.default_document().to_table()
     budget = max(4, round(3000 * scale))
     spec = _spec(budget, 30.0 * max(scale, 0.02), TARGET_RANDOM_SEEDS, popsize)

@@ -5,7 +5,7 @@ report (app.tune.report) and its cluster (app.tune.cluster). Every bad input is 
 the search starts: one message, exit status 2, nothing stored.
 
 The default (no flags) is the plan of docs/tuning.md: train on seven families (seeds 0-2),
-validate on fresh seeds of them (100-101), test on all eight families at seeds 200-203, the
+validate on fresh seeds of them (100-109), test on all eight families at seeds 200-203, the
 family `jumps` left out of training and validation."""
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ DEFAULT_SEEDS = 3
 LEFT_OUT = ("jumps",)
 DEFAULT_TRAIN = tuple(FAMILY_PREFIX + f for f in FAMILIES if f not in LEFT_OUT)
 DEFAULT_TEST = tuple(FAMILY_PREFIX + f for f in FAMILIES)
-DEFAULT_VALIDATION_SEEDS = "100..101"
+DEFAULT_VALIDATION_SEEDS = "100..109"
 DEFAULT_TEST_SEEDS = "200..203"
 DEFAULT_TAIL = "cvar:0.25"
 DEFAULT_TAIL_WEIGHT = 0.5
@@ -142,9 +142,10 @@ def add_parser(sub: Any, add_run_options: Any, whole: Any) -> None:
     g.add_argument(
         "--harm",
         default=DEFAULT_HARM,
-        metavar="PCT,MULT|off",
-        help="do no harm: on every validation case, no metric more than PCT %% worse than "
-        f"the start's, the jumps at most MULT x (default {DEFAULT_HARM})",
+        metavar="PCT,MULT[,family|case]|off",
+        help="do no harm: on each validation family's mean (case: on every validation case), "
+        "no metric more than PCT %% worse than the start's, the jumps at most MULT x "
+        f"(default {DEFAULT_HARM}: family means)",
     )
     g.add_argument(
         "--smoothness",

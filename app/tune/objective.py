@@ -16,6 +16,7 @@ metric that is not finite otherwise (a diverged run) makes the candidate's objec
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -30,6 +31,8 @@ __all__ = [
     "Weights",
     "case_scores",
     "case_terms",
+    "family_groups",
+    "group_means",
     "mean_terms",
     "parse_harm",
     "parse_tail",
@@ -216,15 +219,40 @@ PAPER_TERMS = ("average", "overshoot", "steady", "time")
 JUMP_TERMS = ("jump", "control")
 
 
+HARM_SCOPES = ("family", "case")
+
+
+def family_groups(labels: Sequence[tuple[str, int]]) -> np.ndarray:
+    """Each case's family (its scenario) as an index, in the order the families first come:
+    [("family:rear", 0), ("family:lateral", 0), ("family:rear", 1)] -> [0, 1, 0]."""
+    index: dict[str, int] = {}
+    return np.array([index.setdefault(name, len(index)) for name, _ in labels], dtype=np.int64)
+
+
+def group_means(terms: np.ndarray, groups: np.ndarray) -> np.ndarray:
+    """The mean of each group's cases: [..., n, T] with groups [n] (0..G-1) -> [..., G, T]."""
+    t = np.asarray(terms, dtype=np.float64)
+    g = np.asarray(groups)
+    return np.stack([t[..., g == i, :].mean(axis=-2) for i in range(int(g.max()) + 1)],
+                    axis=-2)  # fmt: skip
+
+
 @dataclass(frozen=True)
 class Harm:
-    """ "Do no harm": on every case, each of the paper's four metrics at most (1 + worse_pct
-    / 100) x the reference's, the largest switch jump and the largest control jump at most
-    jump_multiple x the reference's (each reference value taken at least at its floor, so
-    that a difference too small to count is not a violation)."""
+    """ "Do no harm": each of the paper's four metrics at most (1 + worse_pct / 100) x the
+    reference's, the largest switch jump and the largest control jump at most jump_multiple x
+    the reference's (each reference value taken at least at its floor, so that a difference
+    too small to count is not a violation).
+
+    `scope` says of what: `family` (the default) the means over each family's cases (a
+    scenario's seeds), the quantity a family's report and the issue's target compare, so a
+    candidate that trades one family's metric for the others' is refused however the cases
+    average; `case` every case on its own, which on few seeds per family lets a family's mean
+    move with the seeds drawn (the scope before families were compared)."""
 
     worse_pct: float = 5.0
     jump_multiple: float = 1.5
+    scope: str = "family"
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.worse_pct) and 0.0 <= self.worse_pct <= 1000.0):
@@ -233,50 +261,80 @@ class Harm:
             raise ValueError(
                 f"the jumps' multiple must be in [1, 1000] (got {self.jump_multiple!r})"
             )
+        if self.scope not in HARM_SCOPES:
+            raise ValueError(f"the scope must be one of {', '.join(HARM_SCOPES)} "
+                             f"(got {self.scope!r})")  # fmt: skip
 
     def limits(self, reference: np.ndarray) -> np.ndarray:
-        """The largest allowed value of each term on each case: [n, T] -> [n, T]."""
+        """The largest allowed value of each term on each row (a case or a family's mean):
+        [n, T] -> [n, T]."""
         floor = np.array([FLOORS[t] for t in TERMS])
         factor = np.array([1.0 + self.worse_pct / 100.0 if t in PAPER_TERMS
                            else self.jump_multiple for t in TERMS])  # fmt: skip
         return np.maximum(np.asarray(reference, dtype=np.float64), floor) * factor
 
-    def excess(self, terms: np.ndarray, reference: np.ndarray) -> np.ndarray:
-        """How far each term is beyond its limit, relative to it (0 within): [K, n, T]."""
+    def _rows(self, terms: np.ndarray, reference: np.ndarray, groups: np.ndarray | None
+              ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+        """What the limits apply to: the cases, or (scope family) each family's means."""
+        if self.scope == "case":
+            return np.asarray(terms), np.asarray(reference)
+        if groups is None:
+            raise ValueError("scope family: the limits need each case's family (groups)")
+        return group_means(terms, groups), group_means(reference, groups)
+
+    def excess(self, terms: np.ndarray, reference: np.ndarray,
+               groups: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
+        """How far each term is beyond its limit, relative to it (0 within): terms [K, n, T],
+        reference [n, T] -> [K, n, T] (scope case) or [K, G, T] (scope family: the family
+        means, groups [n] as family_groups gives them)."""
+        return self._excess(*self._rows(terms, reference, groups))
+
+    def _excess(self, terms: np.ndarray, reference: np.ndarray) -> np.ndarray:
         with np.errstate(invalid="ignore"):
-            e = np.maximum(np.asarray(terms) / self.limits(reference) - 1.0, 0.0)
+            e = np.maximum(terms / self.limits(reference) - 1.0, 0.0)
         return np.where(np.isnan(e), np.inf, e)
 
-    def feasible(self, terms: np.ndarray, reference: np.ndarray) -> np.ndarray:
-        """Whether each candidate keeps every limit on every case: [K, n, T] -> [K]."""
-        return np.asarray(np.all(self.excess(terms, reference) == 0.0, axis=(-2, -1)))
+    def feasible(self, terms: np.ndarray, reference: np.ndarray,
+                 groups: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
+        """Whether each candidate keeps every limit: [K, n, T] -> [K]."""
+        return np.asarray(np.all(self.excess(terms, reference, groups) == 0.0, axis=(-2, -1)))
 
-    def violations(self, terms: np.ndarray, reference: np.ndarray, labels: list[str],
-                   limit: int = 5) -> list[str]:  # fmt: skip
-        """One candidate's broken limits in words ([n, T] terms), at most `limit` of them."""
-        lim = self.limits(reference)
+    def violations(self, terms: np.ndarray, reference: np.ndarray,
+                   labels: Sequence[tuple[str, int]], limit: int = 5) -> list[str]:  # fmt: skip
+        """One candidate's broken limits in words ([n, T] terms, the cases' labels), at most
+        `limit` of them."""
+        groups = family_groups(labels)
+        t, r = self._rows(terms[None], reference, groups)
+        names = ([f"{n} seed {s}" for n, s in labels] if self.scope == "case"
+                 else [f"{n} (mean)" for n in dict.fromkeys(n for n, _ in labels)])  # fmt: skip
+        lim = self.limits(r)
         out = []
-        for c, i in zip(*np.nonzero(self.excess(terms[None], reference)[0]), strict=True):
-            out.append(f"{labels[c]}: {TERMS[i]} {terms[c, i]:.4g} > {lim[c, i]:.4g}")
+        for c, i in zip(*np.nonzero(self._excess(t, r)[0]), strict=True):
+            out.append(f"{names[c]}: {TERMS[i]} {t[0, c, i]:.4g} > {lim[c, i]:.4g}")
         return out[:limit] + ([f"and {len(out) - limit} more"] if len(out) > limit else [])
 
     def text(self) -> str:
-        return (f"every case: the four metrics at most {self.worse_pct:g} % worse than Table "
+        where = ("each family's mean over its validation cases" if self.scope == "family"
+                 else "every validation case")  # fmt: skip
+        return (f"{where}: the four metrics at most {self.worse_pct:g} % worse than Table "
                 f"1's, the jumps at most {self.jump_multiple:g}x")  # fmt: skip
 
 
 def parse_harm(text: str) -> Harm | None:
-    """`off`, or `PCT,MULTIPLE` (e.g. 5,1.5)."""
+    """`off`, or `PCT,MULTIPLE[,family|case]` (e.g. 5,1.5: family means)."""
     if text.strip() == "off":
         return None
-    parts = text.split(",")
-    if len(parts) != 2:
-        raise ValueError(f"{text!r}: use PCT,MULTIPLE (e.g. 5,1.5) or off")
+    parts = [p.strip() for p in text.split(",")]
+    if len(parts) not in (2, 3):
+        raise ValueError(f"{text!r}: use PCT,MULTIPLE[,family|case] (e.g. 5,1.5) or off")
+    scope = parts[2] if len(parts) == 3 else "family"
+    if scope not in HARM_SCOPES:
+        raise ValueError(f"{scope!r}: the scope is family (each family's mean) or case")
     try:
-        pct, mult = (float(p) for p in parts)
+        pct, mult = (float(p) for p in parts[:2])
     except ValueError:
         raise ValueError(f"{text!r}: PCT and MULTIPLE must be numbers") from None
-    return Harm(pct, mult)
+    return Harm(pct, mult, scope)
 
 
 def roughness(gains: np.ndarray, scale: np.ndarray) -> np.ndarray:

@@ -17,10 +17,11 @@ knowledge base (also with two searches at once in one process).
 What CMA-ES minimises (the training fitness): the objective on the training cases
 (app.tune.objective: relative to the reference table, Table 1 by default, aggregated with
 the spec's tail), plus `smoothness` x (the candidate's roughness - the reference's), plus, in
-"do no harm" mode, HARM_PENALTY x the mean over the training cases of the relative excess
-over the limits. What chooses the result: the objective on the validation cases among the
-validated candidates (and the start) that keep every limit on every validation case (do no
-harm; while none does, the one least beyond them); without validation cases, the training
+"do no harm" mode, HARM_PENALTY x the mean over the training families (or cases, with the
+limits' scope `case`) of the relative excess over the limits. What chooses the result: the
+objective on the validation cases among the validated candidates (and the start) that keep
+every limit on every validation family's mean (do no harm; scope `case`: on every validation
+case; while none does, the one least beyond them); without validation cases, the training
 fitness (as before validation existed).
 """
 
@@ -35,7 +36,17 @@ from typing import Any, Protocol
 import numpy as np
 
 from app.flights import resolve_scenario
-from app.tune.objective import MEAN, TERMS, Aggregate, Harm, Weights, case_terms, roughness, score
+from app.tune.objective import (
+    MEAN,
+    TERMS,
+    Aggregate,
+    Harm,
+    Weights,
+    case_terms,
+    family_groups,
+    roughness,
+    score,
+)
 from sim.controllers import TRADITIONAL_GAINS
 from sim.engine import Case, GainEvaluator, NoiseParams
 from sim.expert import RuleTable
@@ -81,7 +92,8 @@ little of it in every candidate, as a bound at 0 would (cma's bound handling mir
 samples back inside)."""
 HARM_PENALTY = 10.0
 """Training fitness added per unit of relative excess over a do-no-harm limit, averaged over
-the training cases: 10 % over one limit on one case of 20 adds 0.05."""
+the training families (scope case: cases): 10 % over one limit on one family of 7 adds
+0.14."""
 IMPROVEMENT = 1e-6
 """A validation objective lower by less than this is not an improvement (early stopping)."""
 SPLITS = ("train", "validation", "test")
@@ -418,7 +430,7 @@ class Candidate:
     """One candidate the search scored: CMA-ES's vector, when it was evaluated (evaluations
     so far), its training objective (plain) and fitness (with the penalties) and terms
     [n_train, len(TERMS)]; once validated, its validation objective and terms and whether it
-    keeps the do-no-harm limits on every validation case (None: no such check)."""
+    keeps the do-no-harm limits on validation (None: no such check)."""
 
     x: np.ndarray
     evaluations: int
@@ -519,6 +531,8 @@ class _Search:
         ref_tr, self.labels = split_cases(spec, "train", table, "expert-smooth")
         ref_va, self.val_labels = split_cases(spec, "validation", table, "expert-smooth")
         self.n_tr, self.n_va = len(ref_tr), len(ref_va)
+        self.groups_tr = family_groups(self.labels)
+        self.groups_va = family_groups(self.val_labels) if self.val_labels else None
         ref_eval = evaluator_factory(ref_tr + ref_va)
         ref_terms = case_terms(ref_eval(table.gains[None], None, None))[0]
         self.ref_tr, self.ref_va = ref_terms[: self.n_tr], ref_terms[self.n_tr :]
@@ -563,8 +577,8 @@ class _Search:
         if spec.smoothness and not self.pid:
             fit += spec.smoothness * (roughness(gains, self.gain_scale) - self.rough_ref)
         if spec.harm is not None:
-            fit += HARM_PENALTY * spec.harm.excess(terms, self.ref_tr).sum(axis=(1, 2)) / (
-                self.n_tr)  # fmt: skip
+            excess = spec.harm.excess(terms, self.ref_tr, self.groups_tr)
+            fit += HARM_PENALTY * excess.sum(axis=(1, 2)) / excess.shape[1]
         return plain, np.where(np.isfinite(fit), fit, np.inf)
 
     def judge(self, terms: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -574,7 +588,7 @@ class _Search:
         j = score(terms, self.ref_va, spec.weights, spec.aggregate)
         if spec.harm is None:
             return j, np.zeros(len(j))
-        return j, spec.harm.excess(terms, self.ref_va).sum(axis=(1, 2))
+        return j, spec.harm.excess(terms, self.ref_va, self.groups_va).sum(axis=(1, 2))
 
     def _validated(self, cands: list[Candidate], terms: np.ndarray) -> None:
         j, violation = self.judge(terms)
