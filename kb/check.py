@@ -107,13 +107,17 @@ class CheckSettings:
 
     @property
     def switching(self) -> str:
-        """How gains change at a boundary: 'none' (hard switching), 'error', 'time', or
-        another smoothing mode's name; 'fixed' for a controller that reads no table."""
-        if self.controller == "pid":
-            return "fixed"
+        """How gains change at a boundary: 'none' (hard switching: `expert`), the smoothing
+        mode of `expert-smooth` ('error', 'time', or another mode's name), 'bilinear' for a
+        controller interpolating between the cells' centres (no step at a boundary), and
+        'fixed' for one whose gains do not come from the table's cells."""
         if self.controller == "expert":
             return "none"
-        return self.smoothing.mode
+        if self.controller == "expert-smooth":
+            return self.smoothing.mode
+        if self.controller == "scheduled-pid":
+            return "bilinear"
+        return "fixed"
 
 
 # --- report models -----------------------------------------------------------------------
@@ -170,6 +174,8 @@ class BoundaryJump(_Model):
     cell_b: str
     row_a: int
     col_a: int
+    row_b: int
+    col_b: int
     jump_linear: float
     jump_angular: float
     at_linear: float
@@ -182,6 +188,8 @@ class Finding(_Model):
     kind: Literal["stability", "damping", "jump", "chattering", "monotonicity", "inferred"]
     severity: Severity
     where: str
+    cells: list[tuple[int, int]]
+    """The cells (row, column) the finding is about: one, or the two sides of a boundary."""
     numbers: dict[str, float | str | None]
     message: str
     advice: str
@@ -357,7 +365,7 @@ def _boundary(
     ]
     return BoundaryJump(
         axis=axis, threshold=threshold, unit="m" if axis == "distance" else "deg",
-        cell_a=doc.rule_name(i, j), cell_b=doc.rule_name(k, m), row_a=i, col_a=j,
+        cell_a=doc.rule_name(i, j), cell_b=doc.rule_name(k, m), row_a=i, col_a=j, row_b=k, col_b=m,
         jump_linear=jumps[0][0], jump_angular=jumps[1][0], at_linear=jumps[0][1],
         at_angular=jumps[1][1],
     )  # fmt: skip
@@ -379,6 +387,10 @@ def _boundaries(doc: KnowledgeBaseDocument, s: CheckSettings) -> list[BoundaryJu
     return out
 
 
+def _sides(b: BoundaryJump) -> list[tuple[int, int]]:
+    return [(b.row_a, b.col_a), (b.row_b, b.col_b)]
+
+
 def _boundary_where(b: BoundaryJump) -> str:
     sym = "e_l" if b.axis == "distance" else "|e_a|"
     return f"boundary {sym} = {b.threshold:g} {b.unit} between {b.cell_a} and {b.cell_b}"
@@ -389,6 +401,7 @@ def _boundary_where(b: BoundaryJump) -> str:
 
 def _loop_findings(cell: CellCheck, s: CheckSettings) -> list[Finding]:
     out = []
+    here = [(cell.row, cell.col)]
     for loop in (cell.angular, cell.linear):
         where = f"cell {cell.name} (row {cell.row}, column {cell.col}), {loop.channel} channel"
         gains = f"kp {loop.kp:g}, ki {loop.ki:g}, kd {loop.kd:g}"
@@ -403,7 +416,7 @@ def _loop_findings(cell: CellCheck, s: CheckSettings) -> list[Finding]:
             numbers["pole_magnitude"] = worst.magnitude
         if not (loop.kp or loop.ki or loop.kd):
             out.append(Finding(
-                kind="stability", severity="warning", where=where, numbers=numbers,
+                kind="stability", severity="warning", where=where, cells=here, numbers=numbers,
                 message="no feedback: kp, ki and kd are all 0, so this channel's error is "
                 "never corrected while the errors are in this cell (a pole at z = 1)",
                 advice="give the channel a kp unless the cell is meant to hold this command",
@@ -411,7 +424,7 @@ def _loop_findings(cell: CellCheck, s: CheckSettings) -> list[Finding]:
             continue
         if not loop.stable and worst is not None and worst.magnitude <= 1.0 + 1e-9:
             out.append(Finding(
-                kind="stability", severity="warning", where=where, numbers=numbers,
+                kind="stability", severity="warning", where=where, cells=here, numbers=numbers,
                 message=f"marginally stable with {gains}: a pole on the unit circle at z = "
                 f"{_pole_text(worst)}, so an error here is not driven to zero",
                 advice="add proportional gain",
@@ -420,7 +433,7 @@ def _loop_findings(cell: CellCheck, s: CheckSettings) -> list[Finding]:
         if not loop.stable:
             assert worst is not None
             out.append(Finding(
-                kind="stability", severity="error", where=where, numbers=numbers,
+                kind="stability", severity="error", where=where, cells=here, numbers=numbers,
                 message=f"unstable: the closed loop with {gains} has a pole at z = "
                 f"{_pole_text(worst)} (|z| = {worst.magnitude:.4g} > 1) at dt {s.dt_s:g} s",
                 advice="lower this cell's kp or kd (or shorten the control period); the "
@@ -438,7 +451,7 @@ def _loop_findings(cell: CellCheck, s: CheckSettings) -> list[Finding]:
             least = min((p for p in loop.poles if p.damping is not None),
                         key=lambda p: p.damping or 0.0)  # fmt: skip
             out.append(Finding(
-                kind="damping", severity="warning", where=where, numbers=numbers,
+                kind="damping", severity="warning", where=where, cells=here, numbers=numbers,
                 message=f"poorly damped with {gains}: {', '.join(weak)} (least damped pole "
                 f"z = {_pole_text(least)})",
                 advice="lower kp or ki, or add derivative gain, until the damping ratio is "
@@ -462,7 +475,7 @@ def _jump_findings(bounds: list[BoundaryJump], s: CheckSettings) -> list[Finding
             ("angular", b.jump_angular),
         )
         over = [(ch, j, s.limit(ch)) for ch, j in pairs if j > s.jump_fraction * s.limit(ch)]
-        if not over or sw == "fixed":
+        if not over or sw in ("fixed", "bilinear"):
             continue
         parts = [f"{ch} {j:.3g} units ({j / lim:.0%} of its limit {lim:.3g})"
                  for ch, j, lim in over]  # fmt: skip
@@ -494,7 +507,8 @@ def _jump_findings(bounds: list[BoundaryJump], s: CheckSettings) -> list[Finding
             text += f" without smoothing; the '{sw}' smoothing in force spreads it"
             advice = "none needed while this smoothing is in force"
         out.append(Finding(kind="jump", severity=severity, where=_boundary_where(b),
-                           numbers=numbers, message=text, advice=advice))  # fmt: skip
+                           cells=_sides(b), numbers=numbers, message=text,
+                           advice=advice))  # fmt: skip
     return out
 
 
@@ -502,7 +516,7 @@ def _chatter_findings(doc: KnowledgeBaseDocument, bounds: list[BoundaryJump],
                       s: CheckSettings) -> list[Finding]:  # fmt: skip
     sigma_pos = s.noise.pose_std_m
     sigma_yaw = math.radians(s.noise.yaw_std_deg)
-    if s.switching == "fixed" or (sigma_pos == 0 and sigma_yaw == 0):
+    if s.switching in ("fixed", "bilinear") or (sigma_pos == 0 and sigma_yaw == 0):
         return []
     out = []
     d = list(doc.distance_thresholds_m)
@@ -527,7 +541,7 @@ def _chatter_findings(doc: KnowledgeBaseDocument, bounds: list[BoundaryJump],
         if sigma == 0:
             continue
         out.append(Finding(
-            kind="chattering", severity="warning", where=_boundary_where(b),
+            kind="chattering", severity="warning", where=_boundary_where(b), cells=_sides(b),
             numbers={"noise_std": sigma, "unit": unit, "threshold": at,
                      "jump_linear": b.jump_linear, "jump_angular": b.jump_angular,
                      "switching": s.switching},
@@ -550,7 +564,7 @@ def _monotonic_findings(doc: KnowledgeBaseDocument) -> list[Finding]:
             if far < near:
                 thr = doc.distance_thresholds_m[i]
                 out.append(Finding(
-                    kind="monotonicity", severity="warning",
+                    kind="monotonicity", severity="warning", cells=[(i, j), (i + 1, j)],
                     where=f"{doc.rule_name(i, j)} -> {doc.rule_name(i + 1, j)} "
                     f"(e_l past {thr:g} m)",
                     numbers={"kp_near": near, "kp_far": far, "threshold_m": thr},
@@ -571,7 +585,7 @@ def _inferred_findings(doc: KnowledgeBaseDocument) -> list[Finding]:
                 g = {p: getattr(getattr(rule, p.split(".")[0]), p.split(".")[1])
                      for p in rule.inferred}  # fmt: skip
                 out.append(Finding(
-                    kind="inferred", severity="info",
+                    kind="inferred", severity="info", cells=[(i, j)],
                     where=f"cell {doc.rule_name(i, j)} (row {i}, column {j})",
                     numbers={p: float(v) for p, v in g.items()},
                     message=f"{paths} reconstructed, not read in the source",

@@ -213,6 +213,8 @@ def test_smoothing_in_force_turns_a_jump_into_a_note() -> None:
     no_band = CheckSettings(controller="expert-smooth", smoothing=Smoothing("error", 1.0, 0.0))
     [jump] = [f for f in check_document(doc, no_band).findings if f.kind == "jump"]
     assert jump.severity == "warning"
+    fixed = check_document(doc, CheckSettings(controller="pid"))  # reads no cell's gains
+    assert fixed.switching == "fixed" and not [f for f in fixed.findings if f.kind == "jump"]
     loose = CheckSettings(controller="expert", jump_fraction=0.5)  # 0.21 units < 0.375
     assert not [f for f in check_document(doc, loose).findings if f.kind == "jump"]
 
