@@ -4,6 +4,7 @@
 // lab's constants (controllers, scenarios, metric labels, the sweep's grid) come from
 // GET /api/meta, defined once in Python; the first steps' strip is remembered in localStorage.
 import { call, download, el, href } from "./api.js";
+import { Checks } from "./checks.js";
 import { Compare } from "./compare.js";
 import { Editor } from "./editor.js";
 import { Plots } from "./plots.js";
@@ -58,6 +59,7 @@ class Lab {
     try { this.csv = JSON.parse(localStorage.getItem(CSV_KEY)); } catch { this.csv = null; }
     this.guide = new Guide();
     this.editor = new Editor(this);
+    this.checks = new Checks(this);
     this.plots = new Plots(this);
     this.compare = new Compare(this);
     this.charts = this.plots.charts;

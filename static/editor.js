@@ -162,6 +162,7 @@ export class Editor {
         input.addEventListener("input", () => {
           c[ch][g] = input.value === "" ? null : Number(input.value);
           this.clearProblem(input);
+          this.lab.checks?.schedule();
           // A gain typed in is no longer one reconstructed for the paper's lost value.
           if (c.inferred?.includes(`${ch}.${g}`)) {
             c.inferred = c.inferred.filter((k) => k !== `${ch}.${g}`);
@@ -404,6 +405,7 @@ export class Editor {
   // --- smoothing --------------------------------------------------------------------------
 
   async smoothingChanged(patch = true) {
+    this.lab.checks?.schedule();
     const bands = { distance_band_m: Number($("distance-band").value || 0), angle_band_deg: Number($("angle-band").value || 0) };
     if (patch && this.lab.session) {
       const w = Number($("window").value);
