@@ -303,6 +303,13 @@ def _diff_dict(d: dict[str, Interval] | None) -> dict[str, Any] | None:
     return None if d is None else {k: i.to_dict() for k, i in d.items()}
 
 
+def _difference(a: float, b: float) -> float:
+    """a - b, and 0 when they differ only by the rounding of their last bits (the same
+    command reached by another order of operations is not "higher")."""
+    d = a - b
+    return 0.0 if abs(d) <= 1e-12 * max(abs(a), abs(b)) else d
+
+
 def summarize(arguments: dict[str, Any], scenarios: list[str], seeds: list[int],
               variants: list[Variant], runs: list[dict[str, Any]],
               seed_free: list[str] | None = None) -> StudyResult:  # fmt: skip
@@ -328,7 +335,10 @@ def summarize(arguments: dict[str, Any], scenarios: list[str], seeds: list[int],
             difference[s][v.label] = {
                 row.key: interval(
                     [
-                        values[(s, v.label, row.key)][seed] - values[(s, ref.label, row.key)][seed]
+                        _difference(
+                            values[(s, v.label, row.key)][seed],
+                            values[(s, ref.label, row.key)][seed],
+                        )
                         for seed in seeds
                     ]
                 )
