@@ -26,6 +26,7 @@ from app.flags import (
 from app.labels import METRIC_ROWS
 from app.options import MAX_PERIODS, RunOptions
 from app.runs import MAX_CSV_FILE_BYTES, MAX_SWEEP_VALUES, TRACE_CHUNK
+from sim.controllers import CONTROLLER_NAMES, PAPER_CONTROLLERS
 from sim.params import ParameterError
 
 __all__ = [
@@ -74,8 +75,17 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--json", action="store_true", help="print the metrics as JSON")
     run.set_defaults(handler=_run)
 
-    compare = sub.add_parser("compare", help="the three controllers on one scenario (Table 2)")
+    compare = sub.add_parser(
+        "compare", help="controllers on one scenario (default the paper's three: Table 2)"
+    )
     add_run_options(compare, exclude=("controller",))
+    compare.add_argument(
+        "--controllers",
+        default=None,
+        metavar="NAME,NAME,..",
+        help=f"the controllers compared, in this order: of {', '.join(CONTROLLER_NAMES)} "
+        f"(default {','.join(PAPER_CONTROLLERS)})",
+    )
     compare.add_argument("--json", action="store_true", help="print the comparison as JSON")
     compare.set_defaults(handler=_compare)
 
@@ -95,6 +105,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=_csv(DEFAULT_SPEEDS),
         metavar="V,V,..",
         help=f"speed limits in m/s (default {_csv(DEFAULT_SPEEDS)})",
+    )
+    sweep.add_argument(
+        "--controllers",
+        default=None,
+        metavar="NAME,NAME,..",
+        help="further controllers run at every grid point beside the paper's three (their "
+        "metrics in --json's rows; the direction is judged on the three)",
     )
     sweep.add_argument("--json", action="store_true")
     sweep.set_defaults(handler=_sweep)
@@ -249,8 +266,9 @@ def _compare(args: argparse.Namespace) -> int:
     from app import runs
 
     options = run_options(args)
+    names = _controller_list(args.controllers)
     table, target = _inputs(args, options)
-    result = _cli_errors(lambda: runs.compare(options, table, target))
+    result = _cli_errors(lambda: runs.compare(options, table, target, names))
     if args.json:
         print(_dumps(result.metrics))
     else:
@@ -259,6 +277,18 @@ def _compare(args: argparse.Namespace) -> int:
     for problem in result.diverged:
         print(f"expertpid: {problem}", file=sys.stderr)
     return 1 if result.diverged else 0
+
+
+def _controller_list(text: str | None) -> tuple[str, ...]:
+    """--controllers NAME,NAME,.. (None: the paper's three), each a controller's name."""
+    from app.runs import compared_controllers
+
+    if text is None:
+        return PAPER_CONTROLLERS
+    try:
+        return compared_controllers([part.strip() for part in text.split(",")])
+    except ParameterError as exc:
+        raise CliError(f"--controllers: {exc.message}") from None
 
 
 def _value_list(text: str, flag: str, field: str) -> list[float]:
@@ -283,7 +313,8 @@ def _sweep(args: argparse.Namespace) -> int:
     table, target = _inputs(args, options)
     scales = _value_list(args.scales, "--scales", "command_scale")
     speeds = _value_list(args.speeds, "--speeds", "speed_max_m_s")
-    rows = _cli_errors(lambda: runs.sweep(options, table, target, scales, speeds))
+    names = _controller_list(args.controllers)
+    rows = _cli_errors(lambda: runs.sweep(options, table, target, scales, speeds, None, names))
     print(_dumps(rows) if args.json else format_sweep(rows))
     return 0
 

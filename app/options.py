@@ -26,7 +26,7 @@ from sim.params import Param, ParameterError
 from sim.scenarios import RunSpec
 from sim.vehicle import VehicleParams
 
-__all__ = ["MAX_PERIODS", "OPTION_PARAMS", "RunOptions", "check_periods"]
+__all__ = ["MAX_PERIODS", "OPTION_PARAMS", "RunOptions", "check_periods", "options_markdown"]
 
 _VEHICLE = VehicleParams()
 _METRICS = MetricParams()
@@ -99,6 +99,10 @@ class RunOptions(BaseModel):
     tolerance_m: Number = _opt("tolerance_m", "metrics", "M")
     steady_window_s: Number = _opt("steady_window_s", "metrics", "S")
     arrival_radius_m: Number = _opt("arrival_radius_m", "controller", "M")
+    lookahead_m: Number = _opt("lookahead_m", "controller", "M")
+    pursuit_speed_gain: Number = _opt("pursuit_speed_gain", "controller", "K_V")
+    standoff_m: Number = _opt("standoff_m", "controller", "M")
+    track_spacing_m: Number = _opt("track_spacing_m", "controller", "M")
 
     @field_validator("controller", "smoothing")
     @classmethod
@@ -136,7 +140,9 @@ class RunOptions(BaseModel):
             metrics=dataclasses.replace(
                 _METRICS, tolerance_m=self.tolerance_m, steady_window_s=self.steady_window_s
             ),
-            arrival_radius_m=self.arrival_radius_m,
+            arrival_radius_m=self.arrival_radius_m, lookahead_m=self.lookahead_m,
+            pursuit_speed_gain=self.pursuit_speed_gain, standoff_m=self.standoff_m,
+            track_spacing_m=self.track_spacing_m,
         )  # fmt: skip
 
 
@@ -155,3 +161,18 @@ def check_periods(duration_s: float, dt_s: float, what: str = "duration_s") -> N
 
 OPTION_PARAMS: dict[str, Param] = {name: P.PARAMS[name] for name in RunOptions.model_fields}
 """Each run option's parameter (sim.params): the CLI's help and GET /api/meta read it."""
+
+
+def options_markdown(names: tuple[str, ...]) -> str:
+    """A Markdown table of run options (flag, unit, bounds, default, meaning), generated from
+    their parameters: docs/model.md's block of each controller's options is this text
+    (tests/test_related_controllers.py checks it)."""
+    from app.flags import flag_of
+
+    lines = ["| option | flag | unit | bounds | default | meaning |", "|---|---|---|---|---|---|"]
+    for name in names:
+        p = OPTION_PARAMS[name]
+        default = p.default if not isinstance(p.default, float) else P.number_text(p.default)
+        lines.append(f"| `{name}` | `{flag_of(name)}` | {p.unit} | {p.bounds_text()} | "
+                     f"{default} | {p.help} |")  # fmt: skip
+    return "\n".join(lines)

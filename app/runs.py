@@ -23,7 +23,7 @@ from app.options import RunOptions, check_periods
 from app.sweep import direction
 from kb.problems import problems
 from sim import layout as L
-from sim.controllers import CONTROLLER_NAMES
+from sim.controllers import CONTROLLER_NAMES, PAPER_CONTROLLERS
 from sim.engine import Batch, Case
 from sim.expert import RuleTable
 from sim.params import ParameterError
@@ -37,6 +37,7 @@ __all__ = [
     "Comparison",
     "case_for",
     "compare",
+    "compared_controllers",
     "comparison_cases",
     "file_target",
     "json_metrics",
@@ -102,9 +103,27 @@ def case_for(options: RunOptions, table: RuleTable, target: TargetSpec,
     return case
 
 
-def comparison_cases(options: RunOptions, table: RuleTable, target: TargetSpec) -> list[Case]:
-    """The three controllers' cases of one comparison, in CONTROLLER_NAMES' order."""
-    return [case_for(options, table, target, name) for name in CONTROLLER_NAMES]
+def compared_controllers(names: Any, field: str = "controllers") -> tuple[str, ...]:
+    """The controllers of a comparison: a list of distinct names of CONTROLLER_NAMES (None:
+    the paper's three, PAPER_CONTROLLERS); ParameterError naming `field[i]` for a bad one."""
+    if names is None:
+        return PAPER_CONTROLLERS
+    if not isinstance(names, list | tuple) or not 1 <= len(names) <= len(CONTROLLER_NAMES):
+        n = f"got {len(names)}" if isinstance(names, list | tuple) else "not a list"
+        raise ParameterError(field, f"1 to {len(CONTROLLER_NAMES)} controller names ({n})")
+    for i, name in enumerate(names):
+        if name not in CONTROLLER_NAMES:
+            raise ParameterError(f"{field}[{i}]", f"{str(name)[:40]!r} is not one of "
+                                 f"{', '.join(CONTROLLER_NAMES)}")  # fmt: skip
+        if name in names[:i]:
+            raise ParameterError(f"{field}[{i}]", f"{name!r} is named twice")
+    return tuple(names)
+
+
+def comparison_cases(options: RunOptions, table: RuleTable, target: TargetSpec,
+                     names: tuple[str, ...] = PAPER_CONTROLLERS) -> list[Case]:  # fmt: skip
+    """The cases of one comparison, one per controller of `names`, in its order."""
+    return [case_for(options, table, target, name) for name in names]
 
 
 # --- results --------------------------------------------------------------------------------
@@ -163,12 +182,14 @@ class Comparison:
     cases: list[Case]
 
 
-def compare(options: RunOptions, table: RuleTable, target: TargetSpec) -> Comparison:
-    """The three controllers on one scenario, in one batch (Table 2 of the paper)."""
-    cases = comparison_cases(options, table, target)
+def compare(options: RunOptions, table: RuleTable, target: TargetSpec,
+            names: tuple[str, ...] = PAPER_CONTROLLERS) -> Comparison:  # fmt: skip
+    """The controllers of `names` (default: the paper's three, Table 2) on one scenario, in
+    one batch."""
+    cases = comparison_cases(options, table, target, names)
     results: dict[str, dict[str, Any]] = {}
     diverged = []
-    for name, m in zip(CONTROLLER_NAMES, Batch(cases).run(), strict=True):
+    for name, m in zip(names, Batch(cases).run(), strict=True):
         results[name], reason = json_metrics(m.to_dict(), name)
         if reason:
             diverged.append(reason)
@@ -195,19 +216,22 @@ def sweep_values(values: Any, field: str, what: str) -> list[float]:
 
 
 def sweep(options: RunOptions, table: RuleTable, target: TargetSpec, scales: list[float],
-          speeds: list[float], max_periods: int | None = None) -> list[dict[str, Any]]:  # fmt: skip
+          speeds: list[float], max_periods: int | None = None,
+          names: tuple[str, ...] = PAPER_CONTROLLERS) -> list[dict[str, Any]]:  # fmt: skip
     """Does the paper's direction hold (app.sweep.direction), over a grid of the command
-    scale and the speed limit? One batch runs the three controllers at every grid point. A
-    bad option is refused before the grid runs; with max_periods, so is a grid of more
-    control periods than that (ParameterError naming scales)."""
-    cases = comparison_cases(options, table, target)
+    scale and the speed limit? One batch runs the paper's three controllers (and any other of
+    `names`, whose metrics join each row's) at every grid point. A bad option is refused
+    before the grid runs; with max_periods, so is a grid of more control periods than that
+    (ParameterError naming scales)."""
+    names = PAPER_CONTROLLERS + tuple(n for n in names if n not in PAPER_CONTROLLERS)
+    cases = comparison_cases(options, table, target, names)
     work = len(scales) * len(speeds) * sum(int(c.n_steps or 0) for c in cases)
     if max_periods is not None and work > max_periods:
         raise ParameterError(
             "scales",
-            f"{len(scales)} x {len(speeds)} speeds x 3 controllers of {cases[0].n_steps} "
-            f"control periods is {work:,}; at most {max_periods:,} (fewer values, or a "
-            "shorter duration_s)",
+            f"{len(scales)} x {len(speeds)} speeds x {len(names)} controllers of "
+            f"{cases[0].n_steps} control periods is {work:,}; at most {max_periods:,} (fewer "
+            "values, or a shorter duration_s)",
         )
     grid = [(k, v) for k in scales for v in speeds]
     grid_cases = []
@@ -216,8 +240,9 @@ def sweep(options: RunOptions, table: RuleTable, target: TargetSpec, scales: lis
         grid_cases += [replace(c, vehicle=vehicle) for c in cases]
     metrics = Batch(grid_cases).run()
     out = []
+    per = len(names)
     for g, (k, v) in enumerate(grid):
-        m = {n: metrics[3 * g + i].to_dict() for i, n in enumerate(CONTROLLER_NAMES)}
+        m = {n: metrics[per * g + i].to_dict() for i, n in enumerate(names)}
         out.append({"command_scale": k, "speed_max_m_s": v, "holds": direction(m),
                     "metrics": m})  # fmt: skip
     return out
@@ -250,6 +275,6 @@ def trajectories(cases: list[Case], points: int, max_periods: int) -> dict[str, 
         clean = [[float(v) if math.isfinite(v) else None for v in col] for col in a.T]
         return {"x": clean[0], "y": clean[1]}
 
-    out = {name: polyline(xs[i]) for i, name in enumerate(CONTROLLER_NAMES)}
+    out = {c.controller.name: polyline(xs[i]) for i, c in enumerate(cases)}
     out["reference"] = polyline(ref)
     return out

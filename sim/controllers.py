@@ -1,4 +1,5 @@
-"""The three controllers the paper compares, as specifications the kernel executes.
+"""The controllers, as specifications the kernel executes: the three the paper compares and
+those of its related work.
 
 - ``pid``: the traditional PID, fixed gains. Default (sim.params.PID_GAINS): the gains of
   Table 1's rule for ordinary pursuit (target ahead, |e_a| <= 60 deg, 3 m < e_l < 5 m).
@@ -6,6 +7,14 @@
 - ``expert``: gains switched by the knowledge base's rules (hard switching).
 - ``expert-smooth``: the same with the cubic smoothing of eq. (15), read in the error domain
   (default: a band around each threshold) or in time (a window after each switch).
+- ``pure-pursuit``: the arc to a lookahead point on the UAV's recent track (sim.pursuit); no
+  PID gains.
+- ``scheduled-pid``: the knowledge base's gains interpolated bilinearly between the cells'
+  centres (sim.schedule); no rule switches, so no smoothing.
+- ``tuned-pid``: the fixed-gain PID with the tuned PID's gains (sim.params.TUNED_PID_GAINS,
+  kb/data/tuned_pid.json), the GA-tuned PID's counterpart.
+
+Every name is in sim.params.CONTROLLER's choices, and `make_controller` builds each.
 
 The defaults of every knob are the fields' defaults here, written once.
 """
@@ -26,6 +35,10 @@ TRADITIONAL_GAINS: Gains6 = P.PID_GAINS.default
 tests/test_kb_table1.py checks them against kb/data/table1.json)."""
 
 CONTROLLER_NAMES: tuple[str, ...] = P.CONTROLLER.choices
+PAPER_CONTROLLERS: tuple[str, ...] = ("pid", "expert", "expert-smooth")
+"""The three the paper compares: what `compare` runs unless told otherwise."""
+TUNED_GAINS: Gains6 = P.TUNED_PID_GAINS
+NO_GAINS: Gains6 = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 SMOOTHING_MODES: tuple[str, ...] = P.SMOOTHING.choices
 _SMOOTHING_CODES = {"none": L.SMOOTH_NONE, "error": L.SMOOTH_ERROR, "time": L.SMOOTH_TIME}
 
@@ -40,6 +53,23 @@ class Smoothing:
     distance_band_m: float = P.DISTANCE_BAND.default
     angle_band_deg: float = P.ANGLE_BAND.default
     window_s: float = P.WINDOW.default
+
+
+@dataclass(frozen=True)
+class Pursuit:
+    """Pure pursuit's parameters (sim.pursuit): lookahead [m], speed gain k_v [1/s],
+    stand-off [m] and the spacing of the track's points [m]."""
+
+    lookahead_m: float = P.LOOKAHEAD.default
+    speed_gain: float = P.PURSUIT_SPEED_GAIN.default
+    standoff_m: float = P.STANDOFF.default
+    track_spacing_m: float = P.TRACK_SPACING.default
+
+    def validate(self) -> None:
+        P.LOOKAHEAD.check(self.lookahead_m)
+        P.PURSUIT_SPEED_GAIN.check(self.speed_gain)
+        P.STANDOFF.check(self.standoff_m)
+        P.TRACK_SPACING.check(self.track_spacing_m)
 
 
 @dataclass(frozen=True, eq=False)
@@ -57,6 +87,7 @@ class ControllerSpec:
     smoothing: Smoothing = field(default_factory=lambda: Smoothing(mode="none"))
     derivative_tau_s: float = P.DERIVATIVE_TAU.default
     arrival_radius_m: float = P.ARRIVAL_RADIUS.default
+    pursuit: Pursuit = field(default_factory=Pursuit)
 
     def validate(self) -> None:
         """Raise ParameterError naming the run option that is outside its bounds. Every
@@ -65,6 +96,7 @@ class ControllerSpec:
         P.PID_GAINS.check(self.gains)
         P.DERIVATIVE_TAU.check(self.derivative_tau_s)
         P.ARRIVAL_RADIUS.check(self.arrival_radius_m)
+        self.pursuit.validate()
         sm = self.smoothing
         if sm.mode not in (*SMOOTHING_MODES, "none"):
             raise P.ParameterError("smoothing", f"{sm.mode!r}: use error or time")
@@ -98,6 +130,24 @@ def expert_smooth(
                           arrival_radius_m=arrival_radius_m)  # fmt: skip
 
 
+def pure_pursuit(pursuit: Pursuit | None = None) -> ControllerSpec:
+    pursuit = pursuit or Pursuit()
+    pursuit.validate()
+    return ControllerSpec("pure-pursuit", L.CTRL_PURE_PURSUIT,
+                          RuleTable.single_rule(NO_GAINS, "pure pursuit"), NO_GAINS,
+                          pursuit=pursuit)  # fmt: skip
+
+
+def scheduled_pid(table: RuleTable, arrival_radius_m: float = 0.0) -> ControllerSpec:
+    return ControllerSpec("scheduled-pid", L.CTRL_SCHEDULED, table,
+                          arrival_radius_m=arrival_radius_m)  # fmt: skip
+
+
+def tuned_pid(arrival_radius_m: float = 0.0) -> ControllerSpec:
+    return ControllerSpec("tuned-pid", L.CTRL_PID, RuleTable.single_rule(TUNED_GAINS, "tuned"),
+                          TUNED_GAINS, arrival_radius_m=arrival_radius_m)  # fmt: skip
+
+
 def make_controller(
     name: str,
     table: RuleTable,
@@ -105,12 +155,23 @@ def make_controller(
     gains: Gains6 = TRADITIONAL_GAINS,
     smoothing: Smoothing | None = None,
     arrival_radius_m: float = 0.0,
+    pursuit: Pursuit | None = None,
 ) -> ControllerSpec:
-    """A controller by its command-line name."""
+    """A controller by its command-line name (one of CONTROLLER_NAMES): `gains` are the
+    traditional PID's, `smoothing` expert-smooth's, `pursuit` pure pursuit's; each controller
+    reads only its own (each is checked whatever the controller, as every run option is)."""
+    if pursuit is not None:
+        pursuit.validate()
     if name == "pid":
         return traditional_pid(gains, arrival_radius_m)
     if name == "expert":
         return expert(table, arrival_radius_m)
     if name == "expert-smooth":
         return expert_smooth(table, smoothing, arrival_radius_m)
+    if name == "pure-pursuit":
+        return pure_pursuit(pursuit)
+    if name == "scheduled-pid":
+        return scheduled_pid(table, arrival_radius_m)
+    if name == "tuned-pid":
+        return tuned_pid(arrival_radius_m)
     raise P.ParameterError("controller", f"{name!r} is not {P.CONTROLLER.bounds_text()}")

@@ -22,6 +22,7 @@ import numpy as np
 
 from sim import layout as L
 from sim import params as P
+from sim import pursuit
 from sim.controllers import ControllerSpec
 from sim.expert import RuleTable, wrap_angle
 from sim.kernel import CHUNK_ROBOTS, World, advance_parallel, advance_serial, plan
@@ -171,6 +172,11 @@ def pack_case(fp: np.ndarray, ip: np.ndarray, c: Case) -> None:
     fp[L.P_HEAD_VMIN] = c.metrics.heading_speed_min_m_s
     fp[L.P_ARRIVE] = ctl.arrival_radius_m
     fp[L.P_TGT0 : L.P_TGT0 + len(c.target.params)] = c.target.params
+    pp = ctl.pursuit
+    fp[pursuit.P_PP_LOOKAHEAD] = pp.lookahead_m
+    fp[pursuit.P_PP_GAIN] = pp.speed_gain
+    fp[pursuit.P_PP_STANDOFF] = pp.standoff_m
+    fp[pursuit.P_PP_SPACING] = pp.track_spacing_m
     ip[:] = 0
     ip[L.I_CTRL] = ctl.kind
     ip[L.I_SMOOTH] = ctl.smoothing_code
@@ -451,8 +457,8 @@ class Pool:
         gains in the robot's state, so it joins the new table's output smoothly)."""
         case = self._case(slot)
         ctl = replace(case.controller, table=table)
-        if ctl.kind == L.CTRL_PID:
-            raise ValueError("the traditional PID has no rule table")
+        if ctl.kind in (L.CTRL_PID, L.CTRL_PURE_PURSUIT):
+            raise ValueError(f"{ctl.name} has no rule table")
         self.replace(slot, replace(case, controller=ctl))
 
     def set_target(self, slot: int, target: TargetSpec) -> None:

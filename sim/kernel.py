@@ -59,6 +59,8 @@ from sim.expert import (
 )
 from sim.noise import STREAM_FLOOR, STREAM_POSE, STREAM_TARGET, STREAM_YAW, normal_pair
 from sim.pid import Period, PidGains, pid_step
+from sim.pursuit import pursuit_channels
+from sim.schedule import scheduled_gains
 from sim.target import Recorded, target_track
 from sim.vehicle import move, wheel_loop, wheel_setpoints
 
@@ -324,8 +326,9 @@ def _control(world, n, j, s, dt, work, rec, scratch):  # fmt: skip
                          g, cub)  # fmt: skip
     switched = has_prev & (rule != int(st[L.S_RULE_PREV]))
     period = Period(dt, 1.0 / dt, work[W_ALPHA_D, j])
-    lin, ang = _channels(st, g, (e_l, e_a, e_a_ctl, inside), has_prev, period,
-                         (work[W_LIM_L, j], work[W_LIM_A, j]))  # fmt: skip
+    pose = (work[W_MX, j], work[W_MY, j], work[W_MYAW, j], work[W_MTX, j], work[W_MTY, j])
+    lin, ang = _channels(st, p, q, g, (e_l, e_a, e_a_ctl, inside), has_prev, period,
+                         (work[W_LIM_L, j], work[W_LIM_A, j]), pose)  # fmt: skip
     u_l, u_a, share = _smooth(st, p, q, (switched, has_prev), g, (lin, ang, share), dt, cub)
     cfg = metrics.MetricSettings(p[L.P_TOL], p[L.P_SS_FROM], work[W_HEAD, j])
     cross, along = metrics.update(st, t, (work[W_X, j], work[W_Y, j]),
@@ -366,18 +369,21 @@ def _arrival(st, arrive, e_l, e_a):  # fmt: skip
 def _gains(world, q, p, errors, half, g, cub):  # fmt: skip
     """The gains in force, into g[0:6] (GAIN_NAMES' order), by the controller's kind; returns
     (rule, share). errors: (e_l, |e_a|); half: the error-domain half band widths (0: none)."""
-    if q[L.I_CTRL] == L.CTRL_PID:
+    ctrl = q[L.I_CTRL]
+    if (ctrl == L.CTRL_PID) | (ctrl == L.CTRL_PURE_PURSUIT):
         return _fixed_gains(p, g, cub)
     kb = q[L.I_KB]
     rules = RuleArrays(world.kb_dthr[kb], world.kb_dabove[kb], world.kb_nd[kb],
                        world.kb_athr[kb], world.kb_aabove[kb], world.kb_na[kb],
                        world.kb_gains[kb])  # fmt: skip
+    if ctrl == L.CTRL_SCHEDULED:
+        return scheduled_gains(errors[0], errors[1], rules, g, cub)
     return blend_gains(errors[0], errors[1], rules, half[0], half[1], g, cub)
 
 
 @njit(cache=True, inline="always")
 def _fixed_gains(p, g, cub):  # fmt: skip
-    """The traditional PID: its own six gains, one rule, no cubic."""
+    """The traditional PID: its own six gains, one rule, no cubic (pure pursuit: zeros)."""
     for i in range(6):
         g[i] = p[L.P_GAIN0 + i]
     for i in range(8):
@@ -386,8 +392,11 @@ def _fixed_gains(p, g, cub):  # fmt: skip
 
 
 @njit(cache=True, inline="always")
-def _channels(st, g, errors, has_prev, period, limits):  # fmt: skip
-    """The two channels' period by the controller's form: today the PID of eq. (13), (14)."""
+def _channels(st, p, q, g, errors, has_prev, period, limits, pose):  # fmt: skip
+    """The two channels' period by the controller's form: the PID of eq. (13), (14), or pure
+    pursuit's arc (sim.pursuit). pose: the measured robot (x, y, yaw) and reference (x, y)."""
+    if q[L.I_CTRL] == L.CTRL_PURE_PURSUIT:
+        return pursuit_channels(st, p, (errors[0], errors[1]), pose, limits)
     return _pid_channels(st, g, errors, has_prev, period, limits)
 
 

@@ -147,9 +147,12 @@ CONTROLLER = _p(
     "controller",
     "",
     "expert-smooth",
-    "the controller",
+    "the controller: pid (fixed gains), expert (the knowledge base's rules switched), "
+    "expert-smooth (switched with the cubic smoothing), pure-pursuit (the arc to a lookahead "
+    "point on the UAV's track), scheduled-pid (the rules' gains interpolated between the cells' "
+    "centres), tuned-pid (the fixed gains of the tuned PID, kb/data/tuned_pid.json)",
     kind="choice",
-    choices=("pid", "expert", "expert-smooth"),
+    choices=("pid", "expert", "expert-smooth", "pure-pursuit", "scheduled-pid", "tuned-pid"),
 )
 SEED = _p(
     "seed",
@@ -255,6 +258,55 @@ DERIVATIVE_TAU = _p(
     "the derivative filter's time constant (both channels; 0: unfiltered)",
     low=0.0,
     high=1000.0,
+)
+
+TUNED_PID_GAINS: tuple[float, float, float, float, float, float] = (
+    0.35404904609598375,
+    0.11315114723978073,
+    0.08285909093639016,
+    0.1758330231874884,
+    0.0,
+    0.003282511443842477,
+)
+"""The tuned-pid controller's gains (GAIN_NAMES' order): kb/data/tuned_pid.json's one rule,
+written by scripts/tune-pid with its provenance (sim reads no kb: a test ties them)."""
+
+# --- pure pursuit (sim.pursuit) ------------------------------------------------------------
+LOOKAHEAD = _p(
+    "lookahead_m",
+    "m",
+    0.8,
+    "pure-pursuit: the lookahead distance; the goal is the point of the UAV's recent track "
+    "this far from the UGV, or the UAV itself when it is nearer",
+    low=0.0,
+    high=100.0,
+    low_open=True,
+)
+PURSUIT_SPEED_GAIN = _p(
+    "pursuit_speed_gain",
+    "1/s",
+    1.0,
+    "pure-pursuit: forward speed per metre of distance beyond the stand-off",
+    low=0.0,
+    high=100.0,
+    low_open=True,
+)
+STANDOFF = _p(
+    "standoff_m",
+    "m",
+    0.0,
+    "pure-pursuit: the distance from the UAV at which the UGV stops",
+    low=0.0,
+    high=100.0,
+)
+TRACK_SPACING = _p(
+    "track_spacing_m",
+    "m",
+    0.2,
+    "pure-pursuit: spacing of the points of the UAV's track kept (the last 35)",
+    low=0.0,
+    high=10.0,
+    low_open=True,
 )
 
 # --- the vehicle and its driver (sim.vehicle.VehicleParams) --------------------------------
@@ -429,6 +481,10 @@ PARAMS: dict[str, Param] = {
         PID_GAINS,
         ARRIVAL_RADIUS,
         DERIVATIVE_TAU,
+        LOOKAHEAD,
+        PURSUIT_SPEED_GAIN,
+        STANDOFF,
+        TRACK_SPACING,
         WHEEL_RADIUS,
         TRACK,
         WHEEL_SPEED_MAX,

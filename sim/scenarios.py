@@ -11,7 +11,7 @@ import math
 from dataclasses import dataclass, field
 
 from sim import params as P
-from sim.controllers import TRADITIONAL_GAINS, Gains6, Smoothing, make_controller
+from sim.controllers import TRADITIONAL_GAINS, Gains6, Pursuit, Smoothing, make_controller
 from sim.engine import DEFAULT_DT_S, Case, NoiseParams
 from sim.expert import RuleTable
 from sim.metrics import MetricParams
@@ -20,6 +20,7 @@ from sim.vehicle import VehicleParams
 
 DEFAULT_DURATION_S = 20.0
 _SMOOTHING = Smoothing()
+_PURSUIT = Pursuit()
 
 
 @dataclass(frozen=True)
@@ -39,6 +40,10 @@ class RunSpec:
     window_s: float = _SMOOTHING.window_s
     pid_gains: Gains6 = TRADITIONAL_GAINS
     arrival_radius_m: float = P.ARRIVAL_RADIUS.default
+    lookahead_m: float = _PURSUIT.lookahead_m
+    pursuit_speed_gain: float = _PURSUIT.speed_gain
+    standoff_m: float = _PURSUIT.standoff_m
+    track_spacing_m: float = _PURSUIT.track_spacing_m
     substeps: int = P.SUBSTEPS.default
     vehicle: VehicleParams = field(default_factory=VehicleParams)
     noise: NoiseParams = field(default_factory=NoiseParams)
@@ -47,6 +52,11 @@ class RunSpec:
     @property
     def smoothing_params(self) -> Smoothing:
         return Smoothing(self.smoothing, self.distance_band_m, self.angle_band_deg, self.window_s)
+
+    @property
+    def pursuit_params(self) -> Pursuit:
+        return Pursuit(self.lookahead_m, self.pursuit_speed_gain, self.standoff_m,
+                       self.track_spacing_m)  # fmt: skip
 
 
 def duration_for(target: TargetSpec, spec: RunSpec) -> float:
@@ -63,7 +73,8 @@ def build_case(spec: RunSpec, table: RuleTable, target: TargetSpec | None = None
     tgt = target if target is not None else resolve(spec.scenario, spec.seed)
     ctl = make_controller(spec.controller, table, gains=spec.pid_gains,
                           smoothing=spec.smoothing_params,
-                          arrival_radius_m=spec.arrival_radius_m)  # fmt: skip
+                          arrival_radius_m=spec.arrival_radius_m,
+                          pursuit=spec.pursuit_params)  # fmt: skip
     x, y, yaw_deg = spec.start
     case = Case(
         target=tgt, controller=ctl, vehicle=spec.vehicle, noise=spec.noise,

@@ -29,6 +29,7 @@ from app.sweep import DEFAULT_SPEEDS as SWEEP_SPEEDS
 from kb.document import KnowledgeBaseDocument, default_document
 from kb.problems import problems
 from sim import params as P
+from sim.controllers import CONTROLLER_NAMES, PAPER_CONTROLLERS
 from sim.params import ParameterError
 from sim.target import ScenarioError
 
@@ -41,7 +42,7 @@ MAX_TRAJECTORY_PERIODS = 1_000_000
 MAX_SWEEP_PERIODS = 30_000_000
 """Control periods of one sweep, all runs together (about 3 s of the batch engine)."""
 DEFAULT_TRAJECTORY_POINTS = 800
-COMPARE_EXTRA = ("kb", "scenario_csv", "trajectory_points")
+COMPARE_EXTRA = ("kb", "scenario_csv", "trajectory_points", "controllers")
 SWEEP_EXTRA = ("kb", "scenario_csv", "scales", "speeds")
 DEFAULT_SCALES = list(SWEEP_SCALES)  # the CLI's, defined once in app/sweep.py
 DEFAULT_SPEEDS = list(SWEEP_SPEEDS)
@@ -65,6 +66,12 @@ KB_FIELD = {
 }
 COMPARE_FIELDS = {
     **KB_FIELD,
+    "controllers": {
+        "anyOf": [{"type": "array", "items": {"enum": list(CONTROLLER_NAMES)}, "minItems": 1,
+                   "maxItems": len(CONTROLLER_NAMES), "uniqueItems": True}, {"type": "null"}],
+        "description": "the controllers compared, in this order (default, or null: "
+        f"{', '.join(PAPER_CONTROLLERS)})",
+    },
     "trajectory_points": {
         "type": "integer", "minimum": 0, "maximum": MAX_TRAJECTORY_POINTS,
         "default": DEFAULT_TRAJECTORY_POINTS,
@@ -123,7 +130,8 @@ def _compare(data: dict[str, Any]) -> dict[str, Any]:
         raise ApiError(
             422, [f"trajectory_points: a whole number from 0 to {MAX_TRAJECTORY_POINTS}"]
         )
-    result = runs.compare(options, table, target)  # a ParameterError is a 422 naming its field
+    names = runs.compared_controllers(data.get("controllers"))
+    result = runs.compare(options, table, target, names)  # a ParameterError: 422 naming its field
     return {
         "scenario": target.name,
         "seed": options.seed,

@@ -16,6 +16,7 @@ from sim.controllers import ControllerSpec
 from sim.engine import Case
 from sim.expert import GAIN_NAMES, infer, wrap_angle
 from sim.metrics import METRIC_COLUMNS, finalize_array
+from sim.schedule import scheduled_gains_at
 from sim.target import TGT_HOLD, TGT_TABLE
 
 State = Literal["running", "paused", "error"]
@@ -89,9 +90,14 @@ def rest_row(case: Case, state: np.ndarray, t: float) -> np.ndarray:
     inf = infer(ctl.table, e_l, e_a, *bands)
     row[[L.R_T, L.R_X, L.R_Y, L.R_YAW, L.R_TX, L.R_TY, L.R_EL, L.R_EA, L.R_RULE]] = (
         t, x, y, yaw, tx, ty, e_l, e_a, inf.rule)  # fmt: skip
-    if ctl.kind == L.CTRL_PID:
+    if ctl.kind in (L.CTRL_PID, L.CTRL_PURE_PURSUIT):
         row[L.R_GAIN0 : L.R_GAIN0 + 6] = ctl.gains
         row[L.R_SHARE] = 1.0
+    elif ctl.kind == L.CTRL_SCHEDULED:  # the gains interpolated (sim.schedule), no cubic
+        gains, rule, share = scheduled_gains_at(ctl.table, e_l, e_a)
+        row[L.R_GAIN0 : L.R_GAIN0 + 6] = gains
+        row[L.R_RULE] = rule
+        row[L.R_SHARE] = share
     else:
         row[L.R_GAIN0 : L.R_GAIN0 + 6] = list(inf.gains.values())
         row[L.R_SHARE] = inf.share
