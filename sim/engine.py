@@ -20,9 +20,9 @@ from typing import Any
 
 import numpy as np
 
+from sim import fuzzy, pursuit
 from sim import layout as L
 from sim import params as P
-from sim import pursuit
 from sim.controllers import ControllerSpec
 from sim.expert import RuleTable, wrap_angle
 from sim.kernel import CHUNK_ROBOTS, World, advance_parallel, advance_serial, plan
@@ -177,6 +177,9 @@ def pack_case(fp: np.ndarray, ip: np.ndarray, c: Case) -> None:
     fp[pursuit.P_PP_GAIN] = pp.speed_gain
     fp[pursuit.P_PP_STANDOFF] = pp.standoff_m
     fp[pursuit.P_PP_SPACING] = pp.track_spacing_m
+    fp[fuzzy.P_FZ_OVERLAP_L] = ctl.fuzzy.overlap_l
+    fp[fuzzy.P_FZ_OVERLAP_A] = ctl.fuzzy.overlap_a
+    fp[fuzzy.P_FZ_TNORM] = ctl.fuzzy.tnorm_code
     ip[:] = 0
     ip[L.I_CTRL] = ctl.kind
     ip[L.I_SMOOTH] = ctl.smoothing_code

@@ -57,6 +57,7 @@ from sim.expert import (
     time_smooth,
     wrap_angle,
 )
+from sim.fuzzy import P_FZ_OVERLAP_A, P_FZ_OVERLAP_L, P_FZ_TNORM, fuzzy_gains
 from sim.noise import STREAM_FLOOR, STREAM_POSE, STREAM_TARGET, STREAM_YAW, normal_pair
 from sim.pid import Period, PidGains, pid_step
 from sim.pursuit import pursuit_channels
@@ -378,6 +379,9 @@ def _gains(world, q, p, errors, half, g, cub):  # fmt: skip
                        world.kb_gains[kb])  # fmt: skip
     if ctrl == L.CTRL_SCHEDULED:
         return scheduled_gains(errors[0], errors[1], rules, g, cub)
+    if ctrl == L.CTRL_FUZZY:
+        return fuzzy_gains(errors[0], errors[1], rules, (p[P_FZ_OVERLAP_L], p[P_FZ_OVERLAP_A]),
+                           int(p[P_FZ_TNORM]), g, cub)  # fmt: skip
     return blend_gains(errors[0], errors[1], rules, half[0], half[1], g, cub)
 
 
