@@ -97,7 +97,8 @@ def test_the_flags_keep_their_spelling() -> None:
         "--smoothing", "--distance-band", "--angle-band", "--window", "--pid-gains",
         "--command-scale", "--speed-max", "--turn-rate-max", "--pose-noise", "--yaw-noise",
         "--mocap-rate", "--latency", "--floor-noise", "--tolerance", "--steady-window",
-        "--arrival-radius",
+        "--arrival-radius", "--lookahead", "--pursuit-speed-gain", "--standoff",
+        "--track-spacing",
     ]  # fmt: skip
 
 
