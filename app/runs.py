@@ -11,7 +11,7 @@ Memory does not grow with a run's duration: metrics are kept online, records are
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -24,6 +24,7 @@ from app.options import RunOptions, check_periods
 from app.sweep import direction
 from kb.problems import problems
 from sim import layout as L
+from sim import params as P
 from sim.controllers import CONTROLLER_NAMES, PAPER_CONTROLLERS
 from sim.engine import Batch, Case
 from sim.expert import RuleTable
@@ -37,9 +38,11 @@ __all__ = [
     "TRACE_CHUNK",
     "Comparison",
     "case_for",
+    "check_smoothings",
     "compare",
     "compared_controllers",
     "comparison_cases",
+    "comparison_labels",
     "file_target",
     "json_metrics",
     "run",
@@ -122,10 +125,49 @@ def compared_controllers(names: Any, field: str = "controllers") -> tuple[str, .
     return tuple(names)
 
 
+SMOOTHED = "expert-smooth"
+"""The controller a comparison runs once per smoothing mode when asked to."""
+
+
+def check_smoothings(smoothings: Sequence[str], field: str = "smoothings") -> list[str]:
+    """Smoothing modes of a comparison (sim.params.SMOOTHING's choices; "all": every one),
+    each once; ParameterError(field) naming the first that is not one."""
+    if list(smoothings) == ["all"]:
+        return list(P.SMOOTHING.choices)
+    out: list[str] = []
+    for i, mode in enumerate(smoothings):
+        if mode not in P.SMOOTHING.choices:
+            raise ParameterError(f"{field}[{i}]", f"{str(mode)[:40]!r} is not "
+                                 f"{P.SMOOTHING.bounds_text()}, or all")  # fmt: skip
+        if mode not in out:
+            out.append(mode)
+    return out
+
+
+def comparison_labels(names: Sequence[str] = PAPER_CONTROLLERS,
+                      smoothings: Sequence[str] = ()) -> list[str]:  # fmt: skip
+    """The rows of a comparison, in the order of `names`: each controller, and with
+    smoothings expert-smooth once per mode, labelled `expert-smooth:MODE`."""
+    out: list[str] = []
+    for name in names:
+        if name == SMOOTHED and smoothings:
+            out += [f"{name}:{mode}" for mode in smoothings]
+        else:
+            out.append(name)
+    return out
+
+
 def comparison_cases(options: RunOptions, table: RuleTable, target: TargetSpec,
-                     names: tuple[str, ...] = PAPER_CONTROLLERS) -> list[Case]:  # fmt: skip
-    """The cases of one comparison, one per controller of `names`, in its order."""
-    return [case_for(options, table, target, name) for name in names]
+                     names: Sequence[str] = PAPER_CONTROLLERS,
+                     smoothings: Sequence[str] = ()) -> list[Case]:  # fmt: skip
+    """The cases of one comparison, in comparison_labels' order (a label's smoothing mode
+    in place of the options' own)."""
+    cases = []
+    for label in comparison_labels(names, smoothings):
+        name, _, mode = label.partition(":")
+        opts = options.model_copy(update={"smoothing": mode}) if mode else options
+        cases.append(case_for(opts, table, target, name))
+    return cases
 
 
 # --- results --------------------------------------------------------------------------------
@@ -176,26 +218,31 @@ def run(case: Case, on_rows: Callable[[np.ndarray], None] | None = None) -> Batc
 
 @dataclass(frozen=True)
 class Comparison:
-    """`expertpid compare`: each controller's metrics (JSON-ready, keyed by name), the
-    divergence messages, and the cases run."""
+    """`expertpid compare`: each row's metrics (JSON-ready, keyed by its label: the
+    controller's name, `expert-smooth:MODE` for one smoothing of several), the divergence
+    messages, the cases run and their labels."""
 
     metrics: dict[str, dict[str, Any]]
     diverged: list[str]
     cases: list[Case]
+    labels: tuple[str, ...] = PAPER_CONTROLLERS
 
 
 def compare(options: RunOptions, table: RuleTable, target: TargetSpec,
-            names: tuple[str, ...] = PAPER_CONTROLLERS) -> Comparison:  # fmt: skip
-    """The controllers of `names` (default: the paper's three, Table 2) on one scenario, in
-    one batch."""
-    cases = comparison_cases(options, table, target, names)
+            names: Sequence[str] = PAPER_CONTROLLERS,
+            smoothings: Sequence[str] = ()) -> Comparison:  # fmt: skip
+    """The controllers of `names` (default the paper's three: Table 2) on one scenario, in
+    one batch; with smoothings (modes checked by check_smoothings), expert-smooth once per
+    mode."""
+    labels = comparison_labels(names, smoothings)
+    cases = comparison_cases(options, table, target, names, smoothings)
     results: dict[str, dict[str, Any]] = {}
     diverged = []
-    for name, m in zip(names, Batch(cases).run(), strict=True):
+    for name, m in zip(labels, Batch(cases).run(), strict=True):
         results[name], reason = json_metrics(m.to_dict(), name)
         if reason:
             diverged.append(reason)
-    return Comparison(results, diverged, cases)
+    return Comparison(results, diverged, cases, tuple(labels))
 
 
 def sweep_values(values: Any, field: str, what: str) -> list[float]:
@@ -331,10 +378,11 @@ def _seed_free(cases: list[Case], keys: list[tuple[str, int, Any]], scenario: st
     return not noisy and len({(c.target.name, c.target.params) for c in mine}) == 1
 
 
-def trajectories(cases: list[Case], points: int, max_periods: int) -> dict[str, Any]:
-    """The runs again, recorded, as x-y polylines of at most `points` points each (and the
-    reference point the UGV follows, from the first run); {} for no points or runs longer
-    than max_periods (recording them would double the work)."""
+def trajectories(cases: list[Case], points: int, max_periods: int,
+                 names: Sequence[str] = PAPER_CONTROLLERS) -> dict[str, Any]:  # fmt: skip
+    """The runs again, recorded, as x-y polylines of at most `points` points each, keyed by
+    names (and the reference point the UGV follows, from the first run); {} for no points or
+    runs longer than max_periods (recording them would double the work)."""
     total = max(int(c.n_steps or 0) for c in cases)
     if points <= 0 or total > max_periods:
         return {}
@@ -358,6 +406,6 @@ def trajectories(cases: list[Case], points: int, max_periods: int) -> dict[str, 
         clean = [[float(v) if math.isfinite(v) else None for v in col] for col in a.T]
         return {"x": clean[0], "y": clean[1]}
 
-    out = {c.controller.name: polyline(xs[i]) for i, c in enumerate(cases)}
+    out = {name: polyline(xs[i]) for i, name in enumerate(names)}
     out["reference"] = polyline(ref)
     return out

@@ -4,6 +4,7 @@
 // lab's constants (controllers, scenarios, metric labels, the sweep's grid) come from
 // GET /api/meta, defined once in Python; the first steps' strip is remembered in localStorage.
 import { call, download, el, href } from "./api.js";
+import { Checks } from "./checks.js";
 import { Compare } from "./compare.js";
 import { Editor } from "./editor.js";
 import { Plots } from "./plots.js";
@@ -58,6 +59,7 @@ class Lab {
     try { this.csv = JSON.parse(localStorage.getItem(CSV_KEY)); } catch { this.csv = null; }
     this.guide = new Guide();
     this.editor = new Editor(this);
+    this.checks = new Checks(this);
     this.plots = new Plots(this);
     this.compare = new Compare(this);
     this.charts = this.plots.charts;
@@ -132,6 +134,9 @@ class Lab {
     $("distance-band").value = st.distance_band_m;
     $("angle-band").value = st.angle_band_deg;
     $("window").value = st.window_s;
+    $("gain-filter-tau").value = st.gain_filter_tau_s;
+    $("rate-limit-linear").value = st.rate_limit_linear;
+    $("rate-limit-angular").value = st.rate_limit_angular;
     $("session-info").textContent = `session ${s.id}: ${s.state}, t = ${s.t.toFixed(2)} s`;
   }
 
