@@ -300,8 +300,9 @@ def _analyse(kp: float, ki: float, kd: float, channel: Channel, s: CheckSettings
     settling = overshoot = None
     if stable and (kp or ki or kd):
         slowest = max(p.magnitude for p in poles)
-        # Long enough for the slowest pole to decay to 1e-3 of its start, twice over.
-        n = int(min(100_000, max(50, 2 * math.log(1e-3) / math.log(max(slowest, 1e-9)))))
+        # Long enough for the slowest pole to decay to 1e-3 of its start (step_info takes
+        # the final value from the DC gain, so the horizon only has to cover the settling).
+        n = int(min(100_000, max(50, math.log(1e-3) / math.log(max(slowest, 1e-9)))))
         info = ct.step_info(t_loop, T=np.arange(n) * s.dt_s, SettlingTimeThreshold=0.02)
         settling = _finite_or_none(info["SettlingTime"])
         overshoot = _finite_or_none(info["Overshoot"])

@@ -80,6 +80,12 @@ def test_linear_channel_model_follows_a_kernel_run_of_a_small_step(
     model = 0.02 * step_error(kp, ki, kd, CheckSettings(noise=noise, substeps=substeps), 400)
     assert np.max(np.abs(rec[:, E_A])) == 0.0  # the channels are decoupled on this run
     assert np.max(np.abs(rec[:, E_L] - model)) < 1e-3 * 0.02
+    if latency_s == 0.0 and substeps == 1:
+        # The reported settling time is when the kernel's error enters 2 % of the step for good.
+        [near_ahead] = [c for c in check_document(TABLE1).cells if c.name == "near-ahead"]
+        outside = np.flatnonzero(np.abs(rec[:, E_L]) > 0.02 * 0.02)
+        assert near_ahead.linear.settling_time_s is not None
+        assert abs(near_ahead.linear.settling_time_s - (outside[-1] + 1) * 0.02) <= 0.02 + 1e-9
 
 
 def test_angular_channel_model_follows_a_kernel_run_of_a_small_step() -> None:
