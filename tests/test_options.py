@@ -98,7 +98,8 @@ def test_the_flags_keep_their_spelling() -> None:
         "--rate-limit-linear", "--rate-limit-angular", "--pid-gains",
         "--command-scale", "--speed-max", "--turn-rate-max", "--pose-noise", "--yaw-noise",
         "--mocap-rate", "--latency", "--floor-noise", "--tolerance", "--steady-window",
-        "--arrival-radius",
+        "--arrival-radius", "--lookahead", "--pursuit-speed-gain", "--standoff",
+        "--track-spacing",
     ]  # fmt: skip
 
 
