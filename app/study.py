@@ -149,7 +149,7 @@ class Variant:
 
     @property
     def label(self) -> str:
-        return self.controller if self.smoothing is None else f"{self.controller}/{self.smoothing}"
+        return self.controller if self.smoothing is None else f"{self.controller}:{self.smoothing}"
 
 
 REFERENCE = Variant(P.CONTROLLER.default, P.SMOOTHING.default)

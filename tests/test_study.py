@@ -65,7 +65,7 @@ def test_every_controller_and_smoothing_of_the_params_is_studied(small):
     assert {v["controller"] for v in variants.values()} == set(P.CONTROLLER.choices)
     smoothed = {v["smoothing"] for v in variants.values() if v["controller"] == "expert-smooth"}
     assert smoothed == set(P.SMOOTHING.choices)
-    assert study["reference"] == f"expert-smooth/{P.SMOOTHING.default}"
+    assert study["reference"] == f"expert-smooth:{P.SMOOTHING.default}"
 
 
 def test_the_whole_study_is_one_batch(small):
@@ -164,7 +164,7 @@ def test_a_scenario_the_seeds_do_not_change_is_said(capsys):
         (["--scenarios", "rear,nowhere"], "--scenarios: unknown scenario 'nowhere'"),
         (["--scenarios", "rear,"], "--scenarios: "),
         (["--window", "0"], "--window: "),
-        (["--scenarios", "rear", "--seeds", "0-999", "--duration", "10000"], "robot-periods"),
+        (["--scenarios", "rear", "--seeds", "0-99", "--duration", "10000"], "robot-periods"),
     ],
 )
 def test_bad_input_is_exit_2_with_a_message(capsys, args, words):
@@ -194,7 +194,7 @@ def test_out_writes_the_tables_their_csv_json_and_an_svg_plot(tmp_path, capsys):
     variants = data["scenarios"]["random"]
     assert len(rows) == len(variants) * len(data["metrics"])
     for row in rows:
-        label = row["controller"] + (f"/{row['smoothing']}" if row["smoothing"] else "")
+        label = row["controller"] + (f":{row['smoothing']}" if row["smoothing"] else "")
         want = variants[label]["metrics"][row["metric"]]
         assert (float(row["mean"]) if row["mean"] else None) == want["mean"]
         assert int(row["n"]) == want["n"]
