@@ -99,8 +99,11 @@ class RunOptions(BaseModel):
     tolerance_m: Number = _opt("tolerance_m", "metrics", "M")
     steady_window_s: Number = _opt("steady_window_s", "metrics", "S")
     arrival_radius_m: Number = _opt("arrival_radius_m", "controller", "M")
+    fuzzy_overlap_l: Number = _opt("fuzzy_overlap_l", "controller", "FRACTION")
+    fuzzy_overlap_a: Number = _opt("fuzzy_overlap_a", "controller", "FRACTION")
+    fuzzy_tnorm: str = _opt("fuzzy_tnorm", "controller")
 
-    @field_validator("controller", "smoothing")
+    @field_validator("controller", "smoothing", "fuzzy_tnorm")
     @classmethod
     def _one_of_the_choices(cls, v: str, info: Any) -> str:
         try:
@@ -137,6 +140,8 @@ class RunOptions(BaseModel):
                 _METRICS, tolerance_m=self.tolerance_m, steady_window_s=self.steady_window_s
             ),
             arrival_radius_m=self.arrival_radius_m,
+            fuzzy_overlap_l=self.fuzzy_overlap_l, fuzzy_overlap_a=self.fuzzy_overlap_a,
+            fuzzy_tnorm=self.fuzzy_tnorm,
         )  # fmt: skip
 
 

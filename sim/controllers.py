@@ -136,12 +136,18 @@ def make_controller(
     gains: Gains6 = TRADITIONAL_GAINS,
     smoothing: Smoothing | None = None,
     arrival_radius_m: float = 0.0,
+    fuzzy: FuzzyScheduler | None = None,
 ) -> ControllerSpec:
-    """A controller by its command-line name."""
+    """A controller by its command-line name; `fuzzy` is fuzzy-pid's scheduler (checked
+    whatever the controller, as every run option is)."""
+    if fuzzy is not None:
+        fuzzy.validate()
     if name == "pid":
         return traditional_pid(gains, arrival_radius_m)
     if name == "expert":
         return expert(table, arrival_radius_m)
     if name == "expert-smooth":
         return expert_smooth(table, smoothing, arrival_radius_m)
+    if name == "fuzzy-pid":
+        return fuzzy_pid(table, fuzzy, arrival_radius_m)
     raise P.ParameterError("controller", f"{name!r} is not {P.CONTROLLER.bounds_text()}")

@@ -11,7 +11,13 @@ import math
 from dataclasses import dataclass, field
 
 from sim import params as P
-from sim.controllers import TRADITIONAL_GAINS, Gains6, Smoothing, make_controller
+from sim.controllers import (
+    TRADITIONAL_GAINS,
+    FuzzyScheduler,
+    Gains6,
+    Smoothing,
+    make_controller,
+)
 from sim.engine import DEFAULT_DT_S, Case, NoiseParams
 from sim.expert import RuleTable
 from sim.metrics import MetricParams
@@ -20,6 +26,7 @@ from sim.vehicle import VehicleParams
 
 DEFAULT_DURATION_S = 20.0
 _SMOOTHING = Smoothing()
+_FUZZY = FuzzyScheduler()
 
 
 @dataclass(frozen=True)
@@ -39,6 +46,9 @@ class RunSpec:
     window_s: float = _SMOOTHING.window_s
     pid_gains: Gains6 = TRADITIONAL_GAINS
     arrival_radius_m: float = P.ARRIVAL_RADIUS.default
+    fuzzy_overlap_l: float = _FUZZY.overlap_l
+    fuzzy_overlap_a: float = _FUZZY.overlap_a
+    fuzzy_tnorm: str = _FUZZY.tnorm
     substeps: int = P.SUBSTEPS.default
     vehicle: VehicleParams = field(default_factory=VehicleParams)
     noise: NoiseParams = field(default_factory=NoiseParams)
@@ -47,6 +57,10 @@ class RunSpec:
     @property
     def smoothing_params(self) -> Smoothing:
         return Smoothing(self.smoothing, self.distance_band_m, self.angle_band_deg, self.window_s)
+
+    @property
+    def fuzzy_params(self) -> FuzzyScheduler:
+        return FuzzyScheduler(self.fuzzy_overlap_l, self.fuzzy_overlap_a, self.fuzzy_tnorm)
 
 
 def duration_for(target: TargetSpec, spec: RunSpec) -> float:
@@ -63,7 +77,8 @@ def build_case(spec: RunSpec, table: RuleTable, target: TargetSpec | None = None
     tgt = target if target is not None else resolve(spec.scenario, spec.seed)
     ctl = make_controller(spec.controller, table, gains=spec.pid_gains,
                           smoothing=spec.smoothing_params,
-                          arrival_radius_m=spec.arrival_radius_m)  # fmt: skip
+                          arrival_radius_m=spec.arrival_radius_m,
+                          fuzzy=spec.fuzzy_params)  # fmt: skip
     x, y, yaw_deg = spec.start
     case = Case(
         target=tgt, controller=ctl, vehicle=spec.vehicle, noise=spec.noise,

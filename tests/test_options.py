@@ -60,6 +60,9 @@ def test_each_option_reaches_its_place_in_the_run_spec() -> None:
         {"pid_gains": (0, 0, 0)},
         {"controller": "lqr"},
         {"smoothing": "both"},
+        {"fuzzy_overlap_l": 0.0},
+        {"fuzzy_overlap_a": 1.01},
+        {"fuzzy_tnorm": "max"},
         {"duration_s": 1e5, "dt_s": 1e-4},  # 1e9 control periods
         {"mocap_rate_hz": 1e-20},
         {"latency_s": 1.0},  # 50 periods of 0.02 s; the buffer holds 32
@@ -97,7 +100,7 @@ def test_the_flags_keep_their_spelling() -> None:
         "--smoothing", "--distance-band", "--angle-band", "--window", "--pid-gains",
         "--command-scale", "--speed-max", "--turn-rate-max", "--pose-noise", "--yaw-noise",
         "--mocap-rate", "--latency", "--floor-noise", "--tolerance", "--steady-window",
-        "--arrival-radius",
+        "--arrival-radius", "--fuzzy-overlap-l", "--fuzzy-overlap-a", "--fuzzy-tnorm",
     ]  # fmt: skip
 
 
