@@ -15,6 +15,7 @@ from sim.controllers import (
     TRADITIONAL_GAINS,
     FuzzyScheduler,
     Gains6,
+    Pursuit,
     Smoothing,
     make_controller,
 )
@@ -26,6 +27,7 @@ from sim.vehicle import VehicleParams
 
 DEFAULT_DURATION_S = 20.0
 _SMOOTHING = Smoothing()
+_PURSUIT = Pursuit()
 _FUZZY = FuzzyScheduler()
 
 
@@ -46,6 +48,10 @@ class RunSpec:
     window_s: float = _SMOOTHING.window_s
     pid_gains: Gains6 = TRADITIONAL_GAINS
     arrival_radius_m: float = P.ARRIVAL_RADIUS.default
+    lookahead_m: float = _PURSUIT.lookahead_m
+    pursuit_speed_gain: float = _PURSUIT.speed_gain
+    standoff_m: float = _PURSUIT.standoff_m
+    track_spacing_m: float = _PURSUIT.track_spacing_m
     fuzzy_overlap_l: float = _FUZZY.overlap_l
     fuzzy_overlap_a: float = _FUZZY.overlap_a
     fuzzy_tnorm: str = _FUZZY.tnorm
@@ -57,6 +63,11 @@ class RunSpec:
     @property
     def smoothing_params(self) -> Smoothing:
         return Smoothing(self.smoothing, self.distance_band_m, self.angle_band_deg, self.window_s)
+
+    @property
+    def pursuit_params(self) -> Pursuit:
+        return Pursuit(self.lookahead_m, self.pursuit_speed_gain, self.standoff_m,
+                       self.track_spacing_m)  # fmt: skip
 
     @property
     def fuzzy_params(self) -> FuzzyScheduler:
@@ -78,6 +89,7 @@ def build_case(spec: RunSpec, table: RuleTable, target: TargetSpec | None = None
     ctl = make_controller(spec.controller, table, gains=spec.pid_gains,
                           smoothing=spec.smoothing_params,
                           arrival_radius_m=spec.arrival_radius_m,
+                          pursuit=spec.pursuit_params,
                           fuzzy=spec.fuzzy_params)  # fmt: skip
     x, y, yaw_deg = spec.start
     case = Case(

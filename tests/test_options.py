@@ -100,7 +100,8 @@ def test_the_flags_keep_their_spelling() -> None:
         "--smoothing", "--distance-band", "--angle-band", "--window", "--pid-gains",
         "--command-scale", "--speed-max", "--turn-rate-max", "--pose-noise", "--yaw-noise",
         "--mocap-rate", "--latency", "--floor-noise", "--tolerance", "--steady-window",
-        "--arrival-radius", "--fuzzy-overlap-l", "--fuzzy-overlap-a", "--fuzzy-tnorm",
+        "--arrival-radius", "--lookahead", "--pursuit-speed-gain", "--standoff",
+        "--track-spacing", "--fuzzy-overlap-l", "--fuzzy-overlap-a", "--fuzzy-tnorm",
     ]  # fmt: skip
 
 
