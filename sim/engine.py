@@ -162,6 +162,9 @@ def pack_case(fp: np.ndarray, ip: np.ndarray, c: Case) -> None:
     fp[L.P_HALF_L] = sm.distance_band_m / 2.0
     fp[L.P_HALF_A] = math.radians(sm.angle_band_deg) / 2.0
     fp[L.P_WINDOW] = sm.window_s
+    fp[L.P_SW_TAU] = sm.gain_filter_tau_s
+    fp[L.P_SW_RATE_L] = sm.rate_limit_linear
+    fp[L.P_SW_RATE_A] = sm.rate_limit_angular
     fp[L.P_DTAU] = ctl.derivative_tau_s
     fp[L.P_SIG_POS] = c.noise.pose_std_m
     fp[L.P_SIG_YAW] = math.radians(c.noise.yaw_std_deg)
@@ -668,7 +671,11 @@ class GainEvaluator:
         [K, cols - 1] or None; pairs: bool [K, n_cases], the (candidate, case) pairs to run
         (None: all). Returns metrics [K, n_cases, len(METRIC_COLUMNS)] (None, and the pairs
         not run, as NaN). A pair's metrics do not depend on which other pairs run."""
-        gains = np.ascontiguousarray(gains, dtype=np.float64)
+        # Always a writable copy: numba compiles the kernel once per argument type, and a
+        # read-only array (a RuleTable's gains, as the reference's evaluation passes them) is
+        # another type, so one such call compiled the whole kernel a second time (minutes
+        # inside the first search of `tune` on a loaded machine).
+        gains = np.array(gains, dtype=np.float64, order="C", copy=True)
         rows, cols = self.shape
         if gains.ndim != 4 or gains.shape[1:] != (rows, cols, 6):
             raise ValueError(f"gains must have shape [K, {rows}, {cols}, 6]")
