@@ -161,7 +161,7 @@ CONTROLLER = _p(
         "scheduled-pid",
         "tuned-pid",
         "fuzzy-pid",
-    ),  # fmt: skip
+    ),
 )
 SEED = _p(
     "seed",
