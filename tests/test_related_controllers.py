@@ -376,3 +376,36 @@ def test_a_session_over_rest_runs_a_new_controller_as_expertpid_run_does(
     assert main(argv) == 0
     capsys.readouterr()
     assert log.content == trace.read_bytes()
+
+
+def test_an_exercise_runs_a_new_controller_and_names_a_bad_one() -> None:
+    """An exercise's case may name any controller (scheduled-pid reads the student's table);
+    its figure is the engine's run of that case; a misspelt controller is refused, named."""
+    from app.exercises import ExerciseError, check, compile_document, parse_exercise
+
+    text = """
+id: scheduled
+title: The schedule between the cells
+text: Tune the table for the scheduled PID.
+cases:
+  - scenario: rear
+    seeds: [0]
+    options: {controller: scheduled-pid, duration_s: 6}
+may_change: ["rules[*][*].*"]
+goals:
+  - metric: overshoot_m
+    below: 1.0
+"""
+    ex = parse_exercise(text, "scheduled.yaml")
+    doc = kb.default_document()
+    result = check(ex, compile_document(doc))
+    case = case_of("scheduled-pid", resolve("rear"), duration_s=6.0)
+    overshoot = next(g for g in result["goals"] if g["metric"] == "overshoot_m")
+    assert overshoot["figure"] == simulate(case).metrics.overshoot_m
+    assert (
+        overshoot["figure"]
+        != simulate(case_of("expert-smooth", resolve("rear"), duration_s=6.0)).metrics.overshoot_m
+    )
+    with pytest.raises(ExerciseError) as exc:
+        parse_exercise(text.replace("scheduled-pid", "schedule-pid"), "bad.yaml")
+    assert "controller" in str(exc.value) and "schedule-pid" in str(exc.value)
