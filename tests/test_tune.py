@@ -180,7 +180,9 @@ def test_the_speed_figures_script_runs_at_a_small_scale(capsys):
     t = out["target_local"]
     assert t["cases"] == 20 and t["candidates"] >= 4 and 0 <= t["optimiser_share"] <= 1
     v = out["target_validated"]
-    assert v["cases"] == 20 and v["validation_cases"] == 10 and v["validated"] > 0
+    assert v["cases"] == 20 and v["validation_cases"] == 70 and v["validated"] > 0  # tune's
+    for case in (t, v):  # default validation: 7 families x 10 seeds; CPU within the cores
+        assert 0.0 < case["cpu_s"] <= case["wall_s"] * out["cpus"] + 0.05
     assert v["robot_steps"] > t["robot_steps"]  # the validation's steps are counted
     assert out["validation_cost"] == pytest.approx(v["wall_s"] / t["wall_s"])
     assert {b["scenario"] for b in out["beat_table1_by_10pct"]} == {"rear", "random"}

@@ -60,7 +60,10 @@ def target_case(scale: float, popsize: int | None, client: Any = None,
             aggregate=Aggregate("cvar"), smoothness=0.1,
         )  # fmt: skip
     factory: Any = LocalEvaluator if client is None else (lambda c: DaskEvaluator(client, c))
+    cpu0 = time.process_time()
     r = tune(spec, table, evaluator_factory=factory)
+    cpu_s = time.process_time() - cpu0  # this process's cores: what a shared machine's load
+    # does not inflate (it only delays), so cpu_s / the cores is the time on a quiet machine
     where = "local"
     if client is not None:
         where = f"dask, {len(client.scheduler_info()['workers'])} workers"
@@ -73,6 +76,7 @@ def target_case(scale: float, popsize: int | None, client: Any = None,
         "popsize": r.popsize,
         "robot_steps": r.robot_steps,
         "wall_s": r.wall_s,
+        "cpu_s": cpu_s,
         "evaluate_s": r.evaluate_s,
         "optimiser_share": r.optimiser_share,
         "candidates_per_s": r.evaluations / r.wall_s,
@@ -185,6 +189,7 @@ def format_report(out: dict[str, Any]) -> str:
         lines.append(
             f"target case, {t['where']}: {t['candidates']} candidates (popsize {t['popsize']}) x "
             f"{t['cases']} cases{val}, {t['robot_steps']:.3g} robot-steps in {t['wall_s']:.2f} s "
+            f"(CPU {t['cpu_s']:.1f} s) "
             f"(optimiser and bookkeeping {t['optimiser_share'] * 100:.1f} %), "
             f"{t['candidates_per_s']:.0f} candidates/s, "
             f"{t['robot_steps_per_s']:.3g} robot-steps/s, "
