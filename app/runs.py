@@ -25,7 +25,7 @@ from app.sweep import direction
 from kb.problems import problems
 from sim import layout as L
 from sim import params as P
-from sim.controllers import CONTROLLER_NAMES
+from sim.controllers import CONTROLLER_NAMES, PAPER_CONTROLLERS
 from sim.engine import Batch, Case
 from sim.expert import RuleTable
 from sim.params import SMOOTHING, ParameterError
@@ -40,6 +40,7 @@ __all__ = [
     "case_for",
     "check_smoothings",
     "compare",
+    "compared_controllers",
     "comparison_cases",
     "comparison_labels",
     "file_target",
@@ -107,6 +108,23 @@ def case_for(options: RunOptions, table: RuleTable, target: TargetSpec,
     return case
 
 
+def compared_controllers(names: Any, field: str = "controllers") -> tuple[str, ...]:
+    """The controllers of a comparison: a list of distinct names of CONTROLLER_NAMES (None:
+    the paper's three, PAPER_CONTROLLERS); ParameterError naming `field[i]` for a bad one."""
+    if names is None:
+        return PAPER_CONTROLLERS
+    if not isinstance(names, list | tuple) or not 1 <= len(names) <= len(CONTROLLER_NAMES):
+        n = f"got {len(names)}" if isinstance(names, list | tuple) else "not a list"
+        raise ParameterError(field, f"1 to {len(CONTROLLER_NAMES)} controller names ({n})")
+    for i, name in enumerate(names):
+        if name not in CONTROLLER_NAMES:
+            raise ParameterError(f"{field}[{i}]", f"{str(name)[:40]!r} is not one of "
+                                 f"{', '.join(CONTROLLER_NAMES)}")  # fmt: skip
+        if name in names[:i]:
+            raise ParameterError(f"{field}[{i}]", f"{name!r} is named twice")
+    return tuple(names)
+
+
 SMOOTHED = "expert-smooth"
 """The controller a comparison runs once per smoothing mode when asked to."""
 
@@ -126,11 +144,12 @@ def check_smoothings(smoothings: Sequence[str], field: str = "smoothings") -> li
     return out
 
 
-def comparison_labels(smoothings: Sequence[str] = ()) -> list[str]:
-    """The rows of a comparison, in CONTROLLER_NAMES' order: each controller, and with
+def comparison_labels(names: Sequence[str] = PAPER_CONTROLLERS,
+                      smoothings: Sequence[str] = ()) -> list[str]:  # fmt: skip
+    """The rows of a comparison, in the order of `names`: each controller, and with
     smoothings expert-smooth once per mode, labelled `expert-smooth:MODE`."""
     out: list[str] = []
-    for name in CONTROLLER_NAMES:
+    for name in names:
         if name == SMOOTHED and smoothings:
             out += [f"{name}:{mode}" for mode in smoothings]
         else:
@@ -139,11 +158,12 @@ def comparison_labels(smoothings: Sequence[str] = ()) -> list[str]:
 
 
 def comparison_cases(options: RunOptions, table: RuleTable, target: TargetSpec,
+                     names: Sequence[str] = PAPER_CONTROLLERS,
                      smoothings: Sequence[str] = ()) -> list[Case]:  # fmt: skip
     """The cases of one comparison, in comparison_labels' order (a label's smoothing mode
     in place of the options' own)."""
     cases = []
-    for label in comparison_labels(smoothings):
+    for label in comparison_labels(names, smoothings):
         name, _, mode = label.partition(":")
         opts = options.model_copy(update={"smoothing": mode}) if mode else options
         cases.append(case_for(opts, table, target, name))
@@ -205,15 +225,17 @@ class Comparison:
     metrics: dict[str, dict[str, Any]]
     diverged: list[str]
     cases: list[Case]
-    labels: tuple[str, ...] = CONTROLLER_NAMES
+    labels: tuple[str, ...] = PAPER_CONTROLLERS
 
 
 def compare(options: RunOptions, table: RuleTable, target: TargetSpec,
+            names: Sequence[str] = PAPER_CONTROLLERS,
             smoothings: Sequence[str] = ()) -> Comparison:  # fmt: skip
-    """The three controllers on one scenario, in one batch (Table 2 of the paper); with
-    smoothings (modes checked by check_smoothings), expert-smooth once per mode."""
-    labels = comparison_labels(smoothings)
-    cases = comparison_cases(options, table, target, smoothings)
+    """The controllers of `names` (default the paper's three: Table 2) on one scenario, in
+    one batch; with smoothings (modes checked by check_smoothings), expert-smooth once per
+    mode."""
+    labels = comparison_labels(names, smoothings)
+    cases = comparison_cases(options, table, target, names, smoothings)
     results: dict[str, dict[str, Any]] = {}
     diverged = []
     for name, m in zip(labels, Batch(cases).run(), strict=True):
@@ -243,19 +265,22 @@ def sweep_values(values: Any, field: str, what: str) -> list[float]:
 
 
 def sweep(options: RunOptions, table: RuleTable, target: TargetSpec, scales: list[float],
-          speeds: list[float], max_periods: int | None = None) -> list[dict[str, Any]]:  # fmt: skip
+          speeds: list[float], max_periods: int | None = None,
+          names: tuple[str, ...] = PAPER_CONTROLLERS) -> list[dict[str, Any]]:  # fmt: skip
     """Does the paper's direction hold (app.sweep.direction), over a grid of the command
-    scale and the speed limit? One batch runs the three controllers at every grid point. A
-    bad option is refused before the grid runs; with max_periods, so is a grid of more
-    control periods than that (ParameterError naming scales)."""
-    cases = comparison_cases(options, table, target)
+    scale and the speed limit? One batch runs the paper's three controllers (and any other of
+    `names`, whose metrics join each row's) at every grid point. A bad option is refused
+    before the grid runs; with max_periods, so is a grid of more control periods than that
+    (ParameterError naming scales)."""
+    names = PAPER_CONTROLLERS + tuple(n for n in names if n not in PAPER_CONTROLLERS)
+    cases = comparison_cases(options, table, target, names)
     work = len(scales) * len(speeds) * sum(int(c.n_steps or 0) for c in cases)
     if max_periods is not None and work > max_periods:
         raise ParameterError(
             "scales",
-            f"{len(scales)} x {len(speeds)} speeds x 3 controllers of {cases[0].n_steps} "
-            f"control periods is {work:,}; at most {max_periods:,} (fewer values, or a "
-            "shorter duration_s)",
+            f"{len(scales)} x {len(speeds)} speeds x {len(names)} controllers of "
+            f"{cases[0].n_steps} control periods is {work:,}; at most {max_periods:,} (fewer "
+            "values, or a shorter duration_s)",
         )
     grid = [(k, v) for k in scales for v in speeds]
     grid_cases = []
@@ -264,8 +289,9 @@ def sweep(options: RunOptions, table: RuleTable, target: TargetSpec, scales: lis
         grid_cases += [replace(c, vehicle=vehicle) for c in cases]
     metrics = Batch(grid_cases).run()
     out = []
+    per = len(names)
     for g, (k, v) in enumerate(grid):
-        m = {n: metrics[3 * g + i].to_dict() for i, n in enumerate(CONTROLLER_NAMES)}
+        m = {n: metrics[per * g + i].to_dict() for i, n in enumerate(names)}
         out.append({"command_scale": k, "speed_max_m_s": v, "holds": direction(m),
                     "metrics": m})  # fmt: skip
     return out
@@ -353,7 +379,7 @@ def _seed_free(cases: list[Case], keys: list[tuple[str, int, Any]], scenario: st
 
 
 def trajectories(cases: list[Case], points: int, max_periods: int,
-                 names: Sequence[str] = CONTROLLER_NAMES) -> dict[str, Any]:  # fmt: skip
+                 names: Sequence[str] = PAPER_CONTROLLERS) -> dict[str, Any]:  # fmt: skip
     """The runs again, recorded, as x-y polylines of at most `points` points each, keyed by
     names (and the reference point the UGV follows, from the first run); {} for no points or
     runs longer than max_periods (recording them would double the work)."""
