@@ -6,10 +6,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 from typing import Any
 
 from app.flags import CliError, add_run_options, run_options
+from app.kb_source import open_source
 
 CHECK_FIELDS = ("controller", "smoothing", "distance_band_m", "angle_band_deg", "window_s",
                 "dt_s", "command_scale", "speed_max_m_s", "turn_rate_max_rad_s",
@@ -44,34 +44,6 @@ def add_parser(sub: Any) -> None:
     )  # fmt: skip
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.set_defaults(handler=run_command)
-
-
-def _is_file(text: str) -> bool:
-    return text.lower().endswith(".json") or os.path.sep in text or os.path.lexists(text)
-
-
-def _document(args: argparse.Namespace) -> Any:
-    import kb
-
-    if not args.kb:
-        return kb.default_document()
-    if _is_file(args.kb):
-        try:
-            return kb.load_document(args.kb)
-        except kb.KnowledgeBaseError as exc:
-            raise CliError(str(exc)) from None
-    from app.settings import Settings
-    from kb.store import KnowledgeBaseStore, NotFound, StoreError
-
-    url = args.db or Settings().database_url()
-    try:
-        store = KnowledgeBaseStore(url)
-        store.migrate()
-        return store.get(args.kb).document
-    except NotFound:
-        raise CliError(f"--kb: no knowledge base {args.kb!r} in the library ({url})") from None
-    except StoreError as exc:
-        raise CliError(f"--db: {exc}") from None
 
 
 def format_report(report: Any) -> str:
@@ -110,7 +82,7 @@ def run_command(args: argparse.Namespace) -> int:
     if not (0.0 < args.jump_fraction <= 2.0):
         raise CliError(f"--jump-fraction: {args.jump_fraction:g} must be in (0, 2]")
     options = run_options(args)
-    doc = _document(args)
+    doc = open_source(args, CliError).document
     settings = CheckSettings.from_spec(options.to_run_spec(), jump_fraction=args.jump_fraction)
     report = check_document(doc, settings)
     if args.json:

@@ -13,9 +13,9 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-from dataclasses import dataclass
 from typing import Any
 
+from app.kb_source import Source, open_source
 from app.tune.objective import TERMS, Weights, parse_harm, parse_tail, parse_weights
 from app.tune.search import (
     MODES,
@@ -237,47 +237,6 @@ def add_parser(sub: Any, add_run_options: Any, whole: Any) -> None:
     p.set_defaults(handler=run_command)
 
 
-@dataclass
-class Source:
-    """Where the starting knowledge base came from, and where the result goes."""
-
-    document: Any
-    label: str
-    kb_id: str | None = None
-    etag: str | None = None
-    store: Any = None
-
-
-def _is_file(text: str) -> bool:
-    return text.lower().endswith(".json") or os.path.sep in text or os.path.lexists(text)
-
-
-def _open_source(args: argparse.Namespace, error: type[Exception]) -> Source:
-    import kb
-
-    if not args.kb:
-        return Source(kb.default_document(), "Table 1 (kb/data/table1.json)")
-    if _is_file(args.kb):
-        try:
-            return Source(kb.load_document(args.kb), f"file {os.path.basename(args.kb)}")
-        except kb.KnowledgeBaseError as exc:
-            raise error(str(exc)) from None
-    from app.settings import Settings
-    from kb.store import KnowledgeBaseStore, NotFound, StoreError
-
-    url = args.db or Settings().database_url()
-    try:
-        store = KnowledgeBaseStore(url)
-        store.migrate()
-        stored = store.get(args.kb)
-    except NotFound:
-        raise error(f"--kb: no knowledge base {args.kb!r} in the library ({url})") from None
-    except StoreError as exc:
-        raise error(f"--db: {exc}") from None
-    label = f"library {args.kb} version {stored.version}"
-    return Source(stored.document, label, args.kb, stored.etag, store)
-
-
 def parse_seeds(text: str) -> tuple[int, ...]:
     """`A..B` (both included) or `A,B,C`: whole numbers in [0, 2^63), each once, at most
     MAX_SEED_LIST; ValueError saying what is wrong."""
@@ -442,7 +401,7 @@ def run_command(args: argparse.Namespace) -> int:
     from app.flags import CliError
 
     spec = tune_spec(args, _base_spec(args), CliError)
-    source = _open_source(args, CliError)
+    source = open_source(args, CliError)
     try:
         return _tune_from(args, spec, source)
     except KeyboardInterrupt:  # before the first generation: there is no best yet
