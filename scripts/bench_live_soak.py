@@ -145,10 +145,11 @@ async def _telemetry(url: str, until: float, got: list[float]) -> str | None:
     return None
 
 
-async def _health(url: str, until: float, took: list[float]) -> None:
+async def _health(url: str, until: float, took: list[float], at: list[float]) -> None:
     async with httpx.AsyncClient(base_url=url, timeout=30) as http:
         while time.time() < until:
             t = time.perf_counter()
+            at.append(time.time())
             try:
                 await http.get("/api/health")
                 took.append(time.perf_counter() - t)
@@ -170,8 +171,9 @@ def _clients(kind: str, url: str, sids: list[str], start: float, until: float, o
     async def run() -> dict[str, Any]:
         if kind == "health":
             took: list[float] = []
-            await _health(url, until, took)
-            return {"health": took}
+            at: list[float] = []
+            await _health(url, until, took, at)
+            return {"health": took, "health_at": at}
         times: list[list[float]] = [[] for _ in sids]
         if kind == "telemetry":
             urls = [f"{ws}/api/sessions/{s}/telemetry" for s in sids]
@@ -180,7 +182,10 @@ def _clients(kind: str, url: str, sids: list[str], start: float, until: float, o
         else:
             ends = await asyncio.gather(*[_view(f"{ws}/viser/{s}", until, times[i])
                                           for i, s in enumerate(sids)])  # fmt: skip
+        every = np.concatenate([np.asarray(t) for t in times]) if times else np.zeros(0)
+        per_second = np.histogram(every, bins=np.arange(start, until + 0.5, 1.0))[0]
         return {"delivered": sum(_in_window(t, start, until) for t in times),
+                "per_second": per_second.tolist(),
                 "cut": [e for e in ends if e is not None]}  # fmt: skip
 
     out.put((kind, asyncio.run(run())))
@@ -203,7 +208,8 @@ def _victims(url: str, sids: list[str], start: float, until: float) -> dict[str,
         p.join(30)
     tel = [r for kind, r in got if kind == "telemetry"]
     view = next(r for kind, r in got if kind == "view")
-    health = next(r for kind, r in got if kind == "health")["health"]
+    health_r = next(r for kind, r in got if kind == "health")
+    health = health_r["health"]
     seconds = until - start
     return {
         "telemetry_delivered": sum(r["delivered"] for r in tel),
@@ -211,6 +217,9 @@ def _victims(url: str, sids: list[str], start: float, until: float) -> dict[str,
         "view_delivered": view["delivered"],
         "view_expected": round(min(VIEWS, len(sids)) * RATE_HZ * seconds),
         "cut": [c for r in [*tel, view] for c in r["cut"]],
+        "health_at": list(zip(health_r["health_at"], health, strict=True)),
+        "telemetry_per_second": np.sum([r["per_second"] for r in tel], axis=0).tolist(),
+        "view_per_second": view["per_second"],
         "health_ms": {
             q: float(np.percentile(health, p)) * 1e3 if health else float("nan")
             for q, p in (("p50", 50), ("p99", 99), ("max", 100))
@@ -356,7 +365,7 @@ def attacker(url: str, victims: list[str], until: float, out: Any) -> None:
                 done = await _attack(kind, url, victims, own, min(until, now + ATTACK_S))
             except Exception as exc:  # an attack that fails is reported, the next one runs
                 done = f"failed: {type(exc).__name__}: {exc}"[:200]
-            out.put(f"{kind}: {done}")
+            out.put((kind, now, time.time(), done))
             i += 1
 
     asyncio.run(run())
@@ -401,13 +410,14 @@ def soak(server: Any, minutes: float, attack: bool) -> dict[str, Any]:
     cpu = (_cpu_s(server.proc.pid) - cpu0) / (time.time() - start)
     kids_cpu = max(0.0, kids[1] - kids0[1]) / (time.time() - start)
     stats = server.http.get("/api/live/stats", params={"window_s": minutes * 60.0}).json()
-    attacks: list[str] = []
+    attacks: list[Any] = []
     if proc is not None:
         proc.join(60)
         if proc.is_alive():
             proc.terminate()
         while not reports.empty():
             attacks.append(reports.get())
+    per_attack = by_attack(out, attacks, start)
     return {**out, "minutes": minutes, "attack": attack, "lateness_ms": stats["lateness_ms"],
             "ticks": stats["window"]["ticks"], "missed": stats["window"]["missed"],
             "rss_mb_start": rss0, "rss_mb_end": rss_mb(server.proc.pid), "cpu_cores": cpu,
@@ -415,7 +425,37 @@ def soak(server: Any, minutes: float, attack: bool) -> dict[str, Any]:
             "children_rss_mb_start": kids0[0], "children_rss_mb_end": kids[0],
             "children_cpu_cores": kids_cpu,
             "publisher": stats["publisher"], "downloads": stats["downloads"],
-            "load_average_1min": os.getloadavg()[0], "attacks": attacks}  # fmt: skip
+            "load_average_1min": os.getloadavg()[0],
+            "attacks": [f"{kind}: {done}" for kind, _, _, done in attacks],
+            "by_attack": per_attack}  # fmt: skip
+
+
+def by_attack(out: dict[str, Any], attacks: list[Any], start: float) -> dict[str, Any]:
+    """For each kind of attack, over the seconds of its turns: /api/health p50 / p99 [ms]
+    and the victims' telemetry and 3D-view frames delivered / expected (whole seconds)."""
+    tel = np.asarray(out["telemetry_per_second"])
+    view = np.asarray(out["view_per_second"])
+    health = np.asarray(out["health_at"]).reshape(-1, 2)
+    result: dict[str, Any] = {}
+    for kind in ATTACKS:
+        seconds = np.zeros(len(tel), bool)
+        in_turn = np.zeros(len(health), bool)
+        for k, t0, t1, _ in attacks:
+            if k == kind:
+                seconds[max(0, int(np.ceil(t0 - start))) : max(0, int(t1 - start))] = True
+                in_turn |= (health[:, 0] >= t0) & (health[:, 0] < t1)
+        n = int(seconds.sum())
+        if n == 0:
+            continue
+        took = health[in_turn, 1] * 1e3
+        result[kind] = {
+            "seconds": n,
+            "telemetry_pct": 100.0 * tel[seconds].sum() / (VICTIMS * RATE_HZ * n),
+            "view_pct": 100.0 * view[seconds].sum() / (VIEWS * RATE_HZ * n),
+            "health_p50_ms": float(np.percentile(took, 50)) if len(took) else float("nan"),
+            "health_p99_ms": float(np.percentile(took, 99)) if len(took) else float("nan"),
+        }
+    return result
 
 
 def print_soak(r: dict[str, Any]) -> None:
@@ -455,3 +495,9 @@ def print_soak(r: dict[str, Any]) -> None:
     print(f"  publisher {r['publisher']}; downloads {r['downloads']}")
     for a in r["attacks"]:
         print(f"  attack {a}")
+    for kind, f in r["by_attack"].items():
+        print(
+            f"  during {kind} ({f['seconds']} s): telemetry {f['telemetry_pct']:.1f} %, 3D views "
+            f"{f['view_pct']:.1f} %, /api/health p50 {f['health_p50_ms']:.0f} / p99 "
+            f"{f['health_p99_ms']:.0f} ms"
+        )
