@@ -681,8 +681,9 @@ async def telemetry(ws: WebSocket, session_id: str) -> None:
             problem_response(429, ["(request): too many clients watch this session"])
         )
         return
-    await ws.accept()
-    await hub.serve(ws, session_id, [frame_text(first)])
+    with hub.accepting(session_id):
+        await ws.accept()
+    await hub.serve(ws, session_id, [frame_text(first)])  # counted from before its first await
 
 
 @stats_router.get("/stats", summary="The live loop's timing and the telemetry's figures")

@@ -15,7 +15,7 @@ import contextlib
 import logging
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 from starlette.websockets import WebSocket, WebSocketDisconnect
 
@@ -75,6 +75,7 @@ class TelemetryHub:
         self.on_watchers = on_watchers
         self.clock = clock
         self.clients: dict[str, set[Client]] = {}
+        self._accepting: dict[str, int] = {}  # sockets counted while their upgrade is answered
         self.sent = 0
         self.dropped_frames = 0
         self.dropped_clients = 0
@@ -101,7 +102,22 @@ class TelemetryHub:
                     c.close(f"took no frame for {self.stall_s:g} s")
 
     def count(self, session_id: str) -> int:
-        return len(self.clients.get(session_id, ()))
+        """The session's clients, and those whose upgrade is being accepted."""
+        return len(self.clients.get(session_id, ())) + self._accepting.get(session_id, 0)
+
+    @contextlib.contextmanager
+    def accepting(self, session_id: str) -> Iterator[None]:
+        """Count a socket while its upgrade is answered (the accept awaits: without this,
+        upgrades arriving meanwhile all passed the per-session cap, 188 of 16 under load)."""
+        self._accepting[session_id] = self._accepting.get(session_id, 0) + 1
+        try:
+            yield
+        finally:
+            left = self._accepting[session_id] - 1
+            if left:
+                self._accepting[session_id] = left
+            else:
+                del self._accepting[session_id]
 
     def _add(self, c: Client) -> None:
         self.clients.setdefault(c.session_id, set()).add(c)

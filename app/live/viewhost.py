@@ -9,10 +9,11 @@ loopback port that the app's proxy (`app.live.viewer`) connects to as before.
 
 The server's side of a view is a `RemoteView`, which is its own feeder (the interface of
 `app.live.views.ViewFeeder`): `offer(frame)` puts the frame in the session's slot (a newer
-one replaces it: a view that falls behind skips frames); one sender thread sends every
-slot's frame, cut to what a view draws, in one message per round; the settings and the rule
-regions travel the same way. In the host, each view is fed by a `ViewFeeder` of its own
-(newest frame wins, the views' drawings held to `HOST_SHARE` of the host's interpreter).
+one replaces it: a view that falls behind skips frames); once a period (the telemetry
+rate's), one sender thread sends every slot's frame, cut to what a view draws, in one
+message for all views; the settings and the rule regions travel the same way. In the host,
+each view is fed by a `ViewFeeder` of its own (newest frame wins, the views' drawings held
+to `HOST_SHARE` of the host's interpreter).
 The host tells the server what it needs to know: a browser connected (`has_clients`,
 `wants_frame`), a panel command (a drag of the UAV), the answer to a query (the browsers'
 cameras, the regions drawn: for tests and tools). The host ends with the server (its pipe
@@ -258,7 +259,8 @@ class ViewHost:
             if kind == "frame" and key in self._slots:
                 view.dropped += 1
             self._slots[key] = value
-        self._wake.set()
+        # No wake-up: the sender takes the slots once a period, all views' frames in one
+        # message (a thread woken per frame costs the server a context switch each).
 
     def query(self, session_id: str, name: str) -> Any:
         """getattr(view, name) in the host (called when callable); None when no such view."""
@@ -277,7 +279,7 @@ class ViewHost:
 
     def _send_loop(self, conn: Any) -> None:
         while not self._closed:
-            self._wake.wait(1.0)
+            self._wake.wait(self.period_s)  # a control (start, stop, query) wakes it at once
             self._wake.clear()
             with self._lock:
                 controls, self._controls = self._controls, []
