@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from sim import fuzzy
+from sim import fuzzy, pursuit
 from sim import layout as L
 from sim import params as P
 from sim.controllers import ControllerSpec
@@ -162,6 +162,9 @@ def pack_case(fp: np.ndarray, ip: np.ndarray, c: Case) -> None:
     fp[L.P_HALF_L] = sm.distance_band_m / 2.0
     fp[L.P_HALF_A] = math.radians(sm.angle_band_deg) / 2.0
     fp[L.P_WINDOW] = sm.window_s
+    fp[L.P_SW_TAU] = sm.gain_filter_tau_s
+    fp[L.P_SW_RATE_L] = sm.rate_limit_linear
+    fp[L.P_SW_RATE_A] = sm.rate_limit_angular
     fp[L.P_DTAU] = ctl.derivative_tau_s
     fp[L.P_SIG_POS] = c.noise.pose_std_m
     fp[L.P_SIG_YAW] = math.radians(c.noise.yaw_std_deg)
@@ -172,6 +175,11 @@ def pack_case(fp: np.ndarray, ip: np.ndarray, c: Case) -> None:
     fp[L.P_HEAD_VMIN] = c.metrics.heading_speed_min_m_s
     fp[L.P_ARRIVE] = ctl.arrival_radius_m
     fp[L.P_TGT0 : L.P_TGT0 + len(c.target.params)] = c.target.params
+    pp = ctl.pursuit
+    fp[pursuit.P_PP_LOOKAHEAD] = pp.lookahead_m
+    fp[pursuit.P_PP_GAIN] = pp.speed_gain
+    fp[pursuit.P_PP_STANDOFF] = pp.standoff_m
+    fp[pursuit.P_PP_SPACING] = pp.track_spacing_m
     fp[fuzzy.P_FZ_OVERLAP_L] = ctl.fuzzy.overlap_l
     fp[fuzzy.P_FZ_OVERLAP_A] = ctl.fuzzy.overlap_a
     fp[fuzzy.P_FZ_TNORM] = ctl.fuzzy.tnorm_code
@@ -455,8 +463,8 @@ class Pool:
         gains in the robot's state, so it joins the new table's output smoothly)."""
         case = self._case(slot)
         ctl = replace(case.controller, table=table)
-        if ctl.kind == L.CTRL_PID:
-            raise ValueError("the traditional PID has no rule table")
+        if ctl.kind in (L.CTRL_PID, L.CTRL_PURE_PURSUIT):
+            raise ValueError(f"{ctl.name} has no rule table")
         self.replace(slot, replace(case, controller=ctl))
 
     def set_target(self, slot: int, target: TargetSpec) -> None:
@@ -663,7 +671,11 @@ class GainEvaluator:
         [K, cols - 1] or None; pairs: bool [K, n_cases], the (candidate, case) pairs to run
         (None: all). Returns metrics [K, n_cases, len(METRIC_COLUMNS)] (None, and the pairs
         not run, as NaN). A pair's metrics do not depend on which other pairs run."""
-        gains = np.ascontiguousarray(gains, dtype=np.float64)
+        # Always a writable copy: numba compiles the kernel once per argument type, and a
+        # read-only array (a RuleTable's gains, as the reference's evaluation passes them) is
+        # another type, so one such call compiled the whole kernel a second time (minutes
+        # inside the first search of `tune` on a loaded machine).
+        gains = np.array(gains, dtype=np.float64, order="C", copy=True)
         rows, cols = self.shape
         if gains.ndim != 4 or gains.shape[1:] != (rows, cols, 6):
             raise ValueError(f"gains must have shape [K, {rows}, {cols}, 6]")
