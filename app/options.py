@@ -106,8 +106,11 @@ class RunOptions(BaseModel):
     pursuit_speed_gain: Number = _opt("pursuit_speed_gain", "controller", "K_V")
     standoff_m: Number = _opt("standoff_m", "controller", "M")
     track_spacing_m: Number = _opt("track_spacing_m", "controller", "M")
+    fuzzy_overlap_l: Number = _opt("fuzzy_overlap_l", "controller", "FRACTION")
+    fuzzy_overlap_a: Number = _opt("fuzzy_overlap_a", "controller", "FRACTION")
+    fuzzy_tnorm: str = _opt("fuzzy_tnorm", "controller")
 
-    @field_validator("controller", "smoothing")
+    @field_validator("controller", "smoothing", "fuzzy_tnorm")
     @classmethod
     def _one_of_the_choices(cls, v: str, info: Any) -> str:
         try:
@@ -148,6 +151,8 @@ class RunOptions(BaseModel):
             arrival_radius_m=self.arrival_radius_m, lookahead_m=self.lookahead_m,
             pursuit_speed_gain=self.pursuit_speed_gain, standoff_m=self.standoff_m,
             track_spacing_m=self.track_spacing_m,
+            fuzzy_overlap_l=self.fuzzy_overlap_l, fuzzy_overlap_a=self.fuzzy_overlap_a,
+            fuzzy_tnorm=self.fuzzy_tnorm,
         )  # fmt: skip
 
 
