@@ -15,6 +15,22 @@ from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
 
+def test_a_socket_counts_against_its_session_while_its_upgrade_is_accepted() -> None:
+    from app.live.telemetry import TelemetryHub
+
+    hub = TelemetryHub(asyncio.new_event_loop(), 5.0, lambda _sid, _n: None)
+    with hub.accepting("s"):
+        assert (hub.count("s"), hub.count("t")) == (1, 0)
+        with hub.accepting("s"):
+            assert hub.count("s") == 2
+        assert hub.count("s") == 1
+    assert hub.count("s") == 0
+    with pytest.raises(RuntimeError), hub.accepting("s"):  # an accept that fails
+        raise RuntimeError("the client left")
+    assert hub.count("s") == 0
+
+
+@pytest.mark.slow
 def test_upgrades_that_arrive_while_others_are_accepted_cannot_pass_the_cap(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
