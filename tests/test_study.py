@@ -164,7 +164,7 @@ def test_a_scenario_the_seeds_do_not_change_is_said(capsys):
         (["--scenarios", "rear,nowhere"], "--scenarios: unknown scenario 'nowhere'"),
         (["--scenarios", "rear,"], "--scenarios: "),
         (["--window", "0"], "--window: "),
-        (["--scenarios", "rear", "--seeds", "0-999", "--duration", "10000"], "robot-periods"),
+        (["--scenarios", "rear", "--seeds", "0-99", "--duration", "10000"], "robot-periods"),
     ],
 )
 def test_bad_input_is_exit_2_with_a_message(capsys, args, words):
