@@ -1,0 +1,90 @@
+"""The switching modes on the page, in a real browser against a real server: the bar's
+smoothing selector offers every mode of sim.params, choosing one and typing its numbers in the
+smoothing panel reaches the session, and Compare with "every smoothing" shows expert-smooth
+once per mode with the figures POST /api/compare gives for the same body.
+
+Skipped when /usr/bin/chromium is missing (tests/page_support.py)."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Any
+
+import httpx
+import pytest
+from page_support import CHROMIUM, browser_page, open_lab, quiet_view, served_app
+
+from sim import params as P
+
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.skipif(
+        not CHROMIUM.exists(), reason="needs Debian's chromium at /usr/bin/chromium"
+    ),
+]
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Any, Any, str]]:
+    pytest.importorskip("playwright")
+    with (
+        served_app(tmp_path_factory.mktemp("switch")) as base,
+        browser_page(1440, 900) as (
+            page,
+            log,
+        ),
+    ):
+        open_lab(page, base)
+        quiet_view(page, log)
+        yield page, log, base
+
+
+def test_a_switching_mode_and_its_numbers_reach_the_session(lab: tuple[Any, Any, str]) -> None:
+    page, log, base = lab
+    offered = page.evaluate("[...document.querySelectorAll('#smoothing option')].map(o => o.value)")
+    assert offered == list(P.SMOOTHING.choices)
+    sid = page.evaluate("window.__lab.session.id")
+    page.select_option("#smoothing", "rate")
+    page.wait_for_function("() => window.__lab.session.settings.smoothing === 'rate'")
+    page.fill("#rate-limit-linear", "0.3")
+    page.dispatch_event("#rate-limit-linear", "change")
+    page.wait_for_function("() => window.__lab.session.settings.rate_limit_linear === 0.3")
+    page.fill("#gain-filter-tau", "0.7")
+    page.dispatch_event("#gain-filter-tau", "change")
+    page.wait_for_function("() => window.__lab.session.settings.gain_filter_tau_s === 0.7")
+    settings = httpx.get(f"{base}/api/sessions/{sid}").json()["settings"]
+    got = (settings["smoothing"], settings["rate_limit_linear"], settings["gain_filter_tau_s"])
+    assert got == ("rate", 0.3, 0.7)
+    # A value the server refuses is said, and the session keeps its own.
+    page.fill("#rate-limit-angular", "-1")
+    page.dispatch_event("#rate-limit-angular", "change")
+    page.wait_for_function(
+        "() => document.getElementById('bar-message').textContent.includes('rate_limit_angular')"
+    )
+    assert httpx.get(f"{base}/api/sessions/{sid}").json()["settings"]["rate_limit_angular"] == (
+        P.RATE_LIMIT_ANGULAR.default)  # fmt: skip
+    assert log.errors == []
+
+
+def test_compare_with_every_smoothing_shows_one_row_per_mode(lab: tuple[Any, Any, str]) -> None:
+    page, log, base = lab
+    page.check("#compare-smoothings")
+    page.click("#compare")
+    rows = 2 + len(P.SMOOTHING.choices)
+    page.wait_for_function(
+        f"() => document.querySelectorAll('#metrics tr[data-controller]').length === {rows}"
+    )
+    names = page.evaluate(
+        "[...document.querySelectorAll('#metrics tr[data-controller]')]"
+        ".map(r => r.dataset.controller)"
+    )
+    assert names == ["pid", "expert", *(f"expert-smooth:{m}" for m in P.SMOOTHING.choices)]
+    body = page.evaluate("window.__lab.compare.request")
+    assert body["smoothings"] == ["all"]
+    shown = page.evaluate("window.__lab.compare.result.metrics")
+    assert shown == httpx.post(f"{base}/api/compare", json=body, timeout=120).json()["metrics"]
+    assert "every smoothing" in page.evaluate(
+        "document.getElementById('compare-status').textContent"
+    )
+    assert page.evaluate("Object.keys(window.__lab.compare.result.trajectories).length") == rows + 1
+    assert log.errors == []
