@@ -7,21 +7,35 @@ Skipped when /usr/bin/chromium is missing (tests/page_support.py)."""
 
 from __future__ import annotations
 
+import re
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import httpx
 import pytest
 from page_support import CHROMIUM, browser_page, open_lab, quiet_view, served_app
 
+from app.options import RunOptions
 from sim import params as P
 
-pytestmark = [
-    pytest.mark.slow,
-    pytest.mark.skipif(
-        not CHROMIUM.exists(), reason="needs Debian's chromium at /usr/bin/chromium"
-    ),
-]
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_each_number_of_the_smoothing_panel_is_a_run_option_of_its_bounds() -> None:
+    """The panel's inputs name RunOptions fields (the session's PATCH takes them by name) and
+    refuse in the browser what the server refuses (min above the exclusive lower bound)."""
+    html = (ROOT / "static/index.html").read_text()
+    panel = html[html.index('<details id="smoothing-panel"') :]
+    panel = panel[: panel.index("</details>")]
+    inputs = re.findall(r'<input id="([a-z-]+)" data-path="([a-z_]+)"[^>]*min="([0-9.]+)"', panel)
+    fields = {path: float(low) for _id, path, low in inputs}
+    assert set(fields) == {"distance_band_m", "angle_band_deg", "window_s", "gain_filter_tau_s",
+                           "rate_limit_linear", "rate_limit_angular"}  # fmt: skip
+    for path, low in fields.items():
+        assert path in RunOptions.model_fields, path
+        p = P.PARAMS[path]
+        assert low >= (p.low or 0.0) and (low > p.low if p.low_open else True), path
 
 
 @pytest.fixture(scope="module")
@@ -39,6 +53,8 @@ def lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Any, Any, st
         yield page, log, base
 
 
+@pytest.mark.slow
+@pytest.mark.skipif(not CHROMIUM.exists(), reason="needs Debian's chromium at /usr/bin/chromium")
 def test_a_switching_mode_and_its_numbers_reach_the_session(lab: tuple[Any, Any, str]) -> None:
     page, log, base = lab
     offered = page.evaluate("[...document.querySelectorAll('#smoothing option')].map(o => o.value)")
@@ -66,6 +82,8 @@ def test_a_switching_mode_and_its_numbers_reach_the_session(lab: tuple[Any, Any,
     assert log.errors == []
 
 
+@pytest.mark.slow
+@pytest.mark.skipif(not CHROMIUM.exists(), reason="needs Debian's chromium at /usr/bin/chromium")
 def test_compare_with_every_smoothing_shows_one_row_per_mode(lab: tuple[Any, Any, str]) -> None:
     page, log, base = lab
     page.check("#compare-smoothings")
