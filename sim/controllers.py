@@ -205,12 +205,16 @@ def make_controller(
     smoothing: Smoothing | None = None,
     arrival_radius_m: float = 0.0,
     pursuit: Pursuit | None = None,
+    fuzzy: FuzzyScheduler | None = None,
 ) -> ControllerSpec:
     """A controller by its command-line name (one of CONTROLLER_NAMES): `gains` are the
-    traditional PID's, `smoothing` expert-smooth's, `pursuit` pure pursuit's; each controller
-    reads only its own (each is checked whatever the controller, as every run option is)."""
+    traditional PID's, `smoothing` expert-smooth's, `pursuit` pure pursuit's, `fuzzy` fuzzy-pid's
+    scheduler; each controller reads only its own (each is checked whatever the controller, as
+    every run option is)."""
     if pursuit is not None:
         pursuit.validate()
+    if fuzzy is not None:
+        fuzzy.validate()
     if name == "pid":
         return traditional_pid(gains, arrival_radius_m)
     if name == "expert":
@@ -223,4 +227,6 @@ def make_controller(
         return scheduled_pid(table, arrival_radius_m)
     if name == "tuned-pid":
         return tuned_pid(arrival_radius_m)
+    if name == "fuzzy-pid":
+        return fuzzy_pid(table, fuzzy, arrival_radius_m)
     raise P.ParameterError("controller", f"{name!r} is not {P.CONTROLLER.bounds_text()}")

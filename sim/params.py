@@ -150,9 +150,18 @@ CONTROLLER = _p(
     "the controller: pid (fixed gains), expert (the knowledge base's rules switched), "
     "expert-smooth (switched with the cubic smoothing), pure-pursuit (the arc to a lookahead "
     "point on the UAV's track), scheduled-pid (the rules' gains interpolated between the cells' "
-    "centres), tuned-pid (the fixed gains of the tuned PID, kb/data/tuned_pid.json)",
+    "centres), tuned-pid (the fixed gains of the tuned PID, kb/data/tuned_pid.json), fuzzy-pid "
+    "(the rules read as a fuzzy Sugeno system over e_l and the size of e_a)",
     kind="choice",
-    choices=("pid", "expert", "expert-smooth", "pure-pursuit", "scheduled-pid", "tuned-pid"),
+    choices=(
+        "pid",
+        "expert",
+        "expert-smooth",
+        "pure-pursuit",
+        "scheduled-pid",
+        "tuned-pid",
+        "fuzzy-pid",
+    ),
 )
 SEED = _p(
     "seed",
@@ -508,7 +517,7 @@ FUZZY_OVERLAP_A = _p(
     "fuzzy_overlap_a",
     "",
     0.5,
-    "fuzzy-pid: the same for the |e_a| terms",
+    "fuzzy-pid: the same for the terms on the size of the heading error, abs(e_a)",
     low=0.0,
     high=1.0,
     low_open=True,

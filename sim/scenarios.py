@@ -11,7 +11,14 @@ import math
 from dataclasses import dataclass, field
 
 from sim import params as P
-from sim.controllers import TRADITIONAL_GAINS, Gains6, Pursuit, Smoothing, make_controller
+from sim.controllers import (
+    TRADITIONAL_GAINS,
+    FuzzyScheduler,
+    Gains6,
+    Pursuit,
+    Smoothing,
+    make_controller,
+)
 from sim.engine import DEFAULT_DT_S, Case, NoiseParams
 from sim.expert import RuleTable
 from sim.metrics import MetricParams
@@ -21,6 +28,7 @@ from sim.vehicle import VehicleParams
 DEFAULT_DURATION_S = 20.0
 _SMOOTHING = Smoothing()
 _PURSUIT = Pursuit()
+_FUZZY = FuzzyScheduler()
 
 
 @dataclass(frozen=True)
@@ -47,6 +55,9 @@ class RunSpec:
     pursuit_speed_gain: float = _PURSUIT.speed_gain
     standoff_m: float = _PURSUIT.standoff_m
     track_spacing_m: float = _PURSUIT.track_spacing_m
+    fuzzy_overlap_l: float = _FUZZY.overlap_l
+    fuzzy_overlap_a: float = _FUZZY.overlap_a
+    fuzzy_tnorm: str = _FUZZY.tnorm
     substeps: int = P.SUBSTEPS.default
     vehicle: VehicleParams = field(default_factory=VehicleParams)
     noise: NoiseParams = field(default_factory=NoiseParams)
@@ -62,6 +73,10 @@ class RunSpec:
     def pursuit_params(self) -> Pursuit:
         return Pursuit(self.lookahead_m, self.pursuit_speed_gain, self.standoff_m,
                        self.track_spacing_m)  # fmt: skip
+
+    @property
+    def fuzzy_params(self) -> FuzzyScheduler:
+        return FuzzyScheduler(self.fuzzy_overlap_l, self.fuzzy_overlap_a, self.fuzzy_tnorm)
 
 
 def duration_for(target: TargetSpec, spec: RunSpec) -> float:
@@ -79,7 +94,8 @@ def build_case(spec: RunSpec, table: RuleTable, target: TargetSpec | None = None
     ctl = make_controller(spec.controller, table, gains=spec.pid_gains,
                           smoothing=spec.smoothing_params,
                           arrival_radius_m=spec.arrival_radius_m,
-                          pursuit=spec.pursuit_params)  # fmt: skip
+                          pursuit=spec.pursuit_params,
+                          fuzzy=spec.fuzzy_params)  # fmt: skip
     x, y, yaw_deg = spec.start
     case = Case(
         target=tgt, controller=ctl, vehicle=spec.vehicle, noise=spec.noise,

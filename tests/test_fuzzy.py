@@ -5,12 +5,20 @@ knowledge base."""
 
 from __future__ import annotations
 
+import json
 import math
+import re
+from pathlib import Path
 
 import numpy as np
 import pytest
+from fastapi.testclient import TestClient
 
 import kb
+from app.cli import main
+from app.main import create_app
+from app.options import options_markdown
+from app.settings import Settings
 from kb.fuzzy import fuzzy_rule_base
 from sim import controllers as C
 from sim import layout as L
@@ -19,6 +27,7 @@ from sim import target
 from sim.engine import Case, Pool, simulate
 from sim.expert import GAIN_NAMES, RuleTable
 from sim.params import ParameterError
+from sim.scenarios import RunSpec, build_case
 
 TABLE = kb.default_document().to_table()  # Table 1: e_l 3 and 5 m, |e_a| 60 and 120 deg
 GAIN_COLS = [L.R_GAIN0 + i for i in range(6)]
@@ -190,3 +199,61 @@ def test_bad_fuzzy_parameters_are_named(kwargs, field):
         Pool(capacity=1).add(Case(target.rear(), ctl))
     assert err.value.field == field
     assert P.PARAMS[field].bounds_text() in err.value.message
+
+
+# --- selectable wherever a controller is -----------------------------------------------------
+
+
+def test_compare_and_run_select_the_fuzzy_pid_with_its_options(capsys) -> None:
+    opts = ["--scenario", "rear", "--duration", "4", "--fuzzy-overlap-a", "1", "--fuzzy-tnorm",
+            "min"]  # fmt: skip
+    assert main(["compare", *opts, "--controllers", "fuzzy-pid,expert-smooth", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert list(out) == ["fuzzy-pid", "expert-smooth"]
+    assert main(["run", *opts, "--controller", "fuzzy-pid", "--json"]) == 0
+    ran = json.loads(capsys.readouterr().out)
+    assert ran == out["fuzzy-pid"]
+    spec = RunSpec(scenario="rear", controller="fuzzy-pid", duration_s=4.0, fuzzy_overlap_a=1.0,
+                   fuzzy_tnorm="min")  # fmt: skip
+    assert simulate(build_case(spec, TABLE)).metrics.to_dict() == ran
+    # the options reach the scheduler: the default overlap flies another run
+    assert main(["run", "--scenario", "rear", "--duration", "4", "--controller", "fuzzy-pid",
+                 "--json"]) == 0  # fmt: skip
+    assert json.loads(capsys.readouterr().out) != ran
+
+
+@pytest.mark.parametrize(
+    ("flag", "value", "words"),
+    [("--fuzzy-overlap-l", "0", "--fuzzy-overlap-l: must be > 0"),
+     ("--fuzzy-overlap-a", "1.5", "--fuzzy-overlap-a: must be <= 1"),
+     ("--fuzzy-tnorm", "max", "invalid choice: 'max'")],
+)  # fmt: skip
+def test_run_refuses_a_bad_fuzzy_option_naming_its_flag(capsys, flag, value, words) -> None:
+    try:
+        code = main(["run", "--controller", "fuzzy-pid", flag, value])
+    except SystemExit as stop:  # argparse's own refusal of a choice
+        code = stop.code
+    err = capsys.readouterr().err
+    assert code == 2 and words in err and "Traceback" not in err
+
+
+def test_rest_compare_runs_the_fuzzy_pid_and_names_a_bad_option(tmp_path: Path) -> None:
+    settings = Settings(db_url=f"sqlite:///{tmp_path / 'kb.db'}")
+    with TestClient(create_app(settings)) as client:
+        body = {"scenario": "circle", "duration_s": 3.0, "trajectory_points": 10,
+                "controllers": ["fuzzy-pid", "pid"]}  # fmt: skip
+        r = client.post("/api/compare", json=body)
+        assert r.status_code == 200, r.text
+        assert list(r.json()["metrics"]) == ["fuzzy-pid", "pid"]
+        assert "fuzzy-pid" in client.get("/api/meta").json()["controllers"]
+        r = client.post("/api/compare", json={**body, "fuzzy_tnorm": "max"})
+        assert r.status_code == 422 and "fuzzy_tnorm" in r.text and "Traceback" not in r.text
+        r = client.post("/api/compare", json={**body, "fuzzy_overlap_a": 0})
+        assert r.status_code == 422 and "fuzzy_overlap_a" in r.text
+
+
+def test_docs_model_lists_the_fuzzy_options_as_the_parameters_define_them() -> None:
+    text = (Path(__file__).resolve().parent.parent / "docs" / "model.md").read_text()
+    m = re.search(r"<!-- options:fuzzy -->\n(.*?)\n<!-- /options:fuzzy -->", text, re.S)
+    assert m is not None
+    assert m.group(1) == options_markdown(("fuzzy_overlap_l", "fuzzy_overlap_a", "fuzzy_tnorm"))
