@@ -42,9 +42,11 @@ KERNELS = {"old": old_kernel, "new": new_kernel}
 
 
 def _check_layout() -> None:
-    """The old kernel reads the arrays with its own column numbers: they must still be sim's."""
+    """The old kernel reads the arrays with its own column numbers: they must still be sim's.
+    The arrays may have grown (the related work's columns are appended after the paper's)."""
     moved = [name for name, v in vars(old_layout).items() if name.isupper()
-             and getattr(L, name, v) != v]  # fmt: skip
+             and getattr(L, name, v) != v
+             and not (name.startswith("N_") and getattr(L, name, v) >= v)]  # fmt: skip
     if moved:
         raise SystemExit(f"sim.layout moved {', '.join(moved)} since 8197ca7: this A/B no "
                          "longer applies (the reference kernel reads the old columns)")  # fmt: skip
@@ -127,7 +129,8 @@ def run(reps: int, scale: float) -> dict[str, Any]:
             for name in order:
                 elapsed, end[name] = shape.run(KERNELS[name])
                 figures[shape.name][name].append(shape.figure(elapsed))
-            if not np.array_equal(end["old"], end["new"]):
+            paper = slice(0, old_layout.N_STATE)  # the columns the old kernel knows
+            if not np.array_equal(end["old"][:, paper], end["new"][:, paper]):
                 raise SystemExit(f"{shape.name}: the two kernels ended in different states")
     out: dict[str, Any] = {"reps": reps, "scale": scale, "cores": os.cpu_count(),
                            "load_before": load_before, "load_after": _load(),
