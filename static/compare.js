@@ -25,6 +25,7 @@ export class Compare {
   /** The rows and the sweep's grid, from GET /api/meta. */
   setup(meta) {
     this.metrics = meta.metrics;
+    this.controllers = meta.controllers;
     this.checks = meta.sweep.checks;
     $("sweep-scales").value = meta.sweep.scales.map((v) => fmt(v)).join(", ");
     $("sweep-speeds").value = meta.sweep.speeds.map((v) => fmt(v)).join(", ");
@@ -40,6 +41,7 @@ export class Compare {
     for (const k of ["kb_id", "kb_version", "real_time_factor", "controller"]) delete s[k];
     const body = { ...s, kb: this.lab.editor.draft };
     if ($("compare-smoothings").checked) body.smoothings = ["all"];
+    if ($("compare-controllers").checked) body.controllers = [...this.controllers];
     if (String(s.scenario).endsWith(".csv")) {
       const csv = this.lab.csv;
       if (!csv || csv.session !== this.lab.session.id || csv.name !== s.scenario) return null;
@@ -67,7 +69,10 @@ export class Compare {
     this.lab.guide.done("compare");
     $("compare-empty").hidden = true;
     $("xy").hidden = false;
-    const how = r.data.smoothings.length ? "every smoothing" : `expert-smooth with ${r.data.smoothing} smoothing`;
+    const how = [
+      body.controllers ? "every controller" : "",
+      r.data.smoothings.length ? "every smoothing" : `expert-smooth with ${r.data.smoothing} smoothing`,
+    ].filter(Boolean).join(", ");
     this.status(`${r.data.scenario}, seed ${r.data.seed}, ${fmt(r.data.duration_s)} s, ${how}, knowledge base "${r.data.kb_name}"${r.data.diverged.length ? " — " + r.data.diverged.join("; ") : ""}`);
     this.renderMetrics(r.data.metrics);
     this.drawXY(r.data.trajectories);
@@ -119,8 +124,10 @@ export class Compare {
       ctx.beginPath(); ctx.moveTo(0, py(g)); ctx.lineTo(W, py(g)); ctx.stroke();
       ctx.fillText(fmt(g, 3), 2, py(g) - 2);
     }
-    // The paper's three in their colours; expert-smooth:MODE rows (every smoothing) in others.
-    const order = ["reference", "pid", "expert-smooth", "expert", ...names.filter((n) => n.includes(":"))];
+    // The paper's three in their colours; the related work's controllers and expert-smooth:MODE
+    // rows (every smoothing) in others.
+    const paper = ["reference", "pid", "expert-smooth", "expert"];
+    const order = [...paper, ...names.filter((n) => !paper.includes(n))];
     const color = (n) => COLORS[n] ?? EXTRA_COLORS[order.indexOf(n) % EXTRA_COLORS.length];
     for (const n of order) {
       const t = traj[n];

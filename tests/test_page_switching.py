@@ -106,3 +106,33 @@ def test_compare_with_every_smoothing_shows_one_row_per_mode(lab: tuple[Any, Any
     )
     assert page.evaluate("Object.keys(window.__lab.compare.result.trajectories).length") == rows + 1
     assert log.errors == []
+
+
+def test_compare_with_every_controller_shows_the_related_works_rows(
+    lab: tuple[Any, Any, str],
+) -> None:
+    """The box "every controller" sends every name of /api/meta's controllers: one row each,
+    in that order, the figures the REST API gives for the same body, one trajectory each."""
+    page, log, base = lab
+    page.uncheck("#compare-smoothings")
+    page.check("#compare-controllers")
+    page.evaluate("window.__lab.compare.result = null")
+    page.click("#compare")
+    page.wait_for_function("() => window.__lab.compare.result !== null")
+    names = page.evaluate(
+        "[...document.querySelectorAll('#metrics tr[data-controller]')]"
+        ".map(r => r.dataset.controller)"
+    )
+    expected = httpx.get(f"{base}/api/meta").json()["controllers"]
+    assert names == expected and "pure-pursuit" in names and "fuzzy-pid" in names
+    body = page.evaluate("window.__lab.compare.request")
+    assert body["controllers"] == expected
+    shown = page.evaluate("window.__lab.compare.result.metrics")
+    assert shown == httpx.post(f"{base}/api/compare", json=body, timeout=120).json()["metrics"]
+    assert "every controller" in page.evaluate(
+        "document.getElementById('compare-status').textContent"
+    )
+    drawn = page.evaluate("Object.keys(window.__lab.compare.result.trajectories)")
+    assert sorted(drawn) == sorted([*expected, "reference"])
+    page.uncheck("#compare-controllers")
+    assert log.errors == []
