@@ -9,7 +9,7 @@ loopback port that the app's proxy (`app.live.viewer`) connects to as before.
 
 The server's side of a view is a `RemoteView`, which is its own feeder (the interface of
 `app.live.views.ViewFeeder`): `offer(frame)` puts the frame in the session's slot (a newer
-one replaces it: a view that falls behind skips frames); once a period (the telemetry
+one replaces it: a view that falls behind skips frames); twice a period (the telemetry
 rate's), one sender thread sends every slot's frame, cut to what a view draws, in one
 message for all views; the settings and the rule regions travel the same way. In the host,
 each view is fed by a `ViewFeeder` of its own (newest frame wins, the views' drawings held
@@ -279,7 +279,10 @@ class ViewHost:
 
     def _send_loop(self, conn: Any) -> None:
         while not self._closed:
-            self._wake.wait(self.period_s)  # a control (start, stop, query) wakes it at once
+            # Twice a period: the publisher offers frames in whole ticks (at 30 Hz and 20 ms:
+            # 40, 20, 40, ... ms apart), so no two offers to one view fall in one round and
+            # none is replaced before it is sent. A control (start, stop, query) wakes it.
+            self._wake.wait(self.period_s / 2)
             self._wake.clear()
             with self._lock:
                 controls, self._controls = self._controls, []
