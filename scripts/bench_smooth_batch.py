@@ -5,9 +5,11 @@ Table 1, seeded random flights; R robots x S control periods, on one core) timed
 of a commit BEFORE (default 11f73a1: before the related work's controllers and smoothings, as
 a `git worktree` in /tmp) and in this tree, each in its own process (its own sim/, its own
 numba cache: compilation is a warm-up, not timed). The processes alternate (before, after,
-after, before, ...) so that a change of the machine's load falls on both; each reports the best
-of its repetitions. Both must end with the same metrics, bit for bit (the paper's controllers
-run the code they ran). Prints robot-steps per second of each, and after / before.
+after, before, ...) so that a change of the machine's load falls on both; each process reports
+the best of its repetitions, each tree the median of its processes' (one quiet moment of a
+shared machine does not make the figure), and after / before is the ratio of those medians,
+with each round's ratio beside it. Both must end with the same metrics, bit for bit (the
+paper's controllers run the code they ran).
 Not a test: figures for docs/study.md.
 """
 
@@ -89,7 +91,7 @@ def main() -> int:
             best[name].append(min(res["times_s"]))  # type: ignore[arg-type]
             digests[name].add(str(res["digest"]))
     work = args.robots * args.steps
-    rate = {k: work / min(v) for k, v in best.items()}
+    rate = {k: work / statistics.median(v) for k, v in best.items()}
     ratios = [a / b for a, b in zip(best["before"], best["after"], strict=True)]
     report = {
         "before": {"commit": args.before, "tree": str(trees["before"]),
@@ -107,11 +109,16 @@ def main() -> int:
     if args.json:
         print(json.dumps(report, indent=2))
         return 0
-    print(f"expert-smooth, one batch of {args.robots} robots x {args.steps} periods, one core, "
-          f"best of {args.reps}, {args.rounds} alternating rounds")  # fmt: skip
+    print(
+        f"expert-smooth, one batch of {args.robots} robots x {args.steps} periods, one core, "
+        f"best of {args.reps} per process, median of {args.rounds} alternating rounds"
+    )
     for k in ("before", "after"):
-        print(f"  {k:6} {report[k]['commit']:>10}: {rate[k] / 1e6:7.2f} M robot-steps/s "  # type: ignore[index]
-              f"(best {min(best[k]):.3f} s)")  # fmt: skip
+        commit = str(report[k]["commit"])  # type: ignore[index]
+        print(
+            f"  {k:6} {commit:>10}: {rate[k] / 1e6:7.2f} M robot-steps/s "
+            f"(median {statistics.median(best[k]):.3f} s, best {min(best[k]):.3f} s)"
+        )
     print(f"  after / before: {report['after_over_before']:.3f} "
           f"(per round {', '.join(f'{x:.3f}' for x in ratios)}; median "
           f"{statistics.median(ratios):.3f})")  # fmt: skip
