@@ -236,7 +236,7 @@ def interval(values: Sequence[float], confidence: float = CONFIDENCE) -> Interva
     n = len(a)
     if n == 0:
         return Interval(None, None, None, 0)
-    if np.all(a == a[0]):  # one value, however often (a fixed flight without noise)
+    if np.ptp(a) <= 1e-12 * np.abs(a).max():  # one value, however often, to its last bits
         v = float(a[0])
         return Interval(v, None, None, 1) if n < 2 else Interval(v, v, v, n)
     mean = float(a.mean())
