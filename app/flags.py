@@ -16,6 +16,7 @@ from pydantic.fields import FieldInfo
 
 from app.options import OPTION_PARAMS, RunOptions
 from kb.problems import Loc, location, problems
+from sim import params as P
 from sim.params import ParameterError
 
 __all__ = [
@@ -201,3 +202,16 @@ def join_negative_lists(argv: Sequence[str]) -> list[str]:
             out.append(tok)
             i += 1
     return out
+
+
+def options_markdown(names: tuple[str, ...]) -> str:
+    """A Markdown table of run options (flag, unit, bounds, default, meaning), generated from
+    their parameters: docs/model.md's block of each controller's options is this text
+    (tests/test_related_controllers.py checks it)."""
+    lines = ["| option | flag | unit | bounds | default | meaning |", "|---|---|---|---|---|---|"]
+    for name in names:
+        p = OPTION_PARAMS[name]
+        default = p.default if not isinstance(p.default, float) else P.number_text(p.default)
+        lines.append(f"| `{name}` | `{flag_of(name)}` | {p.unit} | {p.bounds_text()} | "
+                     f"{default} | {p.help} |")  # fmt: skip
+    return "\n".join(lines)

@@ -26,7 +26,7 @@ from sim.params import Param, ParameterError
 from sim.scenarios import RunSpec
 from sim.vehicle import VehicleParams
 
-__all__ = ["MAX_PERIODS", "OPTION_PARAMS", "RunOptions", "check_periods", "options_markdown"]
+__all__ = ["MAX_PERIODS", "OPTION_PARAMS", "RunOptions", "check_periods"]
 
 _VEHICLE = VehicleParams()
 _METRICS = MetricParams()
@@ -171,18 +171,3 @@ def check_periods(duration_s: float, dt_s: float, what: str = "duration_s") -> N
 
 OPTION_PARAMS: dict[str, Param] = {name: P.PARAMS[name] for name in RunOptions.model_fields}
 """Each run option's parameter (sim.params): the CLI's help and GET /api/meta read it."""
-
-
-def options_markdown(names: tuple[str, ...]) -> str:
-    """A Markdown table of run options (flag, unit, bounds, default, meaning), generated from
-    their parameters: docs/model.md's block of each controller's options is this text
-    (tests/test_related_controllers.py checks it)."""
-    from app.flags import flag_of
-
-    lines = ["| option | flag | unit | bounds | default | meaning |", "|---|---|---|---|---|---|"]
-    for name in names:
-        p = OPTION_PARAMS[name]
-        default = p.default if not isinstance(p.default, float) else P.number_text(p.default)
-        lines.append(f"| `{name}` | `{flag_of(name)}` | {p.unit} | {p.bounds_text()} | "
-                     f"{default} | {p.help} |")  # fmt: skip
-    return "\n".join(lines)

@@ -32,7 +32,19 @@ from typing import Any
 PREFIX = "expertpid-"
 KEEP_IN_TREE = 2
 KEEP_SHARED = 4
-COMPILED = ("fastmath", "noise", "pid", "vehicle", "target", "expert", "metrics", "kernel")
+COMPILED = (
+    "fastmath",
+    "noise",
+    "pid",
+    "vehicle",
+    "target",
+    "expert",
+    "metrics",
+    "pursuit",
+    "schedule",
+    "fuzzy",
+    "kernel",
+)
 """The modules of sim/ with compiled (numba) functions, imported under the keyed cache."""
 
 

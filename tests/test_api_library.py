@@ -287,6 +287,8 @@ def test_the_openapi_schema_lists_the_whole_api_with_examples(client: TestClient
         ("POST", "/api/kbs/{kb_id}/versions/{n}/restore"),
         ("GET", "/api/kbs/{kb_id}/export"),
         ("GET", "/api/kbs/{kb_id}/infer"),
+        ("GET", "/api/kbs/{kb_id}/check"),
+        ("POST", "/api/kbs/check"),
         ("POST", "/api/sessions"),
         ("GET", "/api/sessions"),
         ("GET", "/api/exercises"),

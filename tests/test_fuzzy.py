@@ -16,8 +16,8 @@ from fastapi.testclient import TestClient
 
 import kb
 from app.cli import main
+from app.flags import options_markdown
 from app.main import create_app
-from app.options import options_markdown
 from app.settings import Settings
 from kb.fuzzy import fuzzy_rule_base
 from sim import controllers as C

@@ -19,8 +19,8 @@ from fastapi.testclient import TestClient
 
 import kb
 from app.cli import main
+from app.flags import options_markdown
 from app.main import create_app
-from app.options import options_markdown
 from app.settings import Settings
 from sim import layout as L
 from sim import params as P

@@ -332,7 +332,8 @@ def test_compare_refuses_an_unknown_smoothing_naming_it(capsys, client):
     assert proc.returncode == 2 and proc.stdout == ""
     assert "--smoothings: 'cubic' is not one of error, time" in proc.stderr
     for bad, field in ((["cubic"], "smoothings[0]: "), ("all", "smoothings: "),
-                       (["error"] * 7, "smoothings: ")):  # fmt: skip
+                       (["error"] * 7, "smoothings: "), ({}, "smoothings: "),
+                       ("", "smoothings: ")):  # fmt: skip
         r = client.post("/api/compare", json={"duration_s": 1.0, "smoothings": bad})
         assert r.status_code == 422, r.text
         assert any(p.startswith(field) for p in r.json()["problems"]), r.json()

@@ -78,10 +78,13 @@ COMPARE_FIELDS = {
         "description": "x-y points of each trajectory in the answer (evenly spaced in time)",
     },
     "smoothings": {
-        "type": "array", "items": {"type": "string", "enum": [*P.SMOOTHING.choices, "all"]},
-        "maxItems": len(P.SMOOTHING.choices), "default": [],
+        "anyOf": [{"type": "array",
+                   "items": {"type": "string", "enum": [*P.SMOOTHING.choices, "all"]},
+                   "maxItems": len(P.SMOOTHING.choices)}, {"type": "null"}],
+        "default": [],
         "description": "expert-smooth once per smoothing mode listed (rows expert-smooth:MODE; "
-                       "[\"all\"]: every mode); none: once, with the options' smoothing",
+                       "[\"all\"]: every mode); none (or null): once, with the options' "
+                       "smoothing",
     },
 }  # fmt: skip
 SWEEP_FIELDS = {
@@ -136,7 +139,9 @@ def _compare(data: dict[str, Any]) -> dict[str, Any]:
         raise ApiError(
             422, [f"trajectory_points: a whole number from 0 to {MAX_TRAJECTORY_POINTS}"]
         )
-    smoothings = data.get("smoothings") or []
+    smoothings = data.get("smoothings")
+    if smoothings is None:  # (not `or []`: an empty object or string is a wrong type, a 422)
+        smoothings = []
     if not isinstance(smoothings, list) or len(smoothings) > len(P.SMOOTHING.choices):
         n = len(P.SMOOTHING.choices)
         modes_text = P.SMOOTHING.bounds_text()

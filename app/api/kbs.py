@@ -55,11 +55,12 @@ from sim.params import ParameterError
 
 
 class KbIdSegment(StringConvertor):
-    """One path segment, but not `import`: /api/kbs/import is the import route, and no
-    knowledge base can have that id (ids are generated, or `default`), so a GET there is a
-    405 naming POST rather than a 404 for a knowledge base that cannot exist."""
+    """One path segment, but not `import` or `check`: /api/kbs/import and /api/kbs/check (a
+    draft's checks) are routes of their own, and no knowledge base can have those ids (ids
+    are generated, or `default`), so a GET there is a 405 naming POST rather than a 404 for a
+    knowledge base that cannot exist."""
 
-    regex = "(?!import(?:/|$))[^/]+"
+    regex = "(?!(?:import|check)(?:/|$))[^/]+"
 
 
 register_url_convertor("kb_id", KbIdSegment())
