@@ -95,7 +95,7 @@ async def page_features(request: Request) -> dict[str, bool]:
     """What this server offers the page: whether sessions have a 3D view (viser installed
     and enabled), so that the page embeds it only when it is there."""
     live = getattr(request.app.state, "live", None)
-    return {"viewer": getattr(live, "make_view", None) is not None}
+    return {"viewer": getattr(live, "views", None) is not None}  # SessionManager.views
 
 
 @router.get("/doc/img/{file}")
