@@ -697,16 +697,7 @@ class GainEvaluator:
             angle_thresholds_rad)  # fmt: skip
         dabove[:, :nd] = base.distance_above
         aabove[:, :na] = base.angle_above
-        if nd and (np.any(np.diff(dthr[:, :nd], axis=1) <= 0.0) or np.any(dthr[:, :nd] <= 0.0)
-                   or np.any(dthr[:, :nd] > P.MAX_DISTANCE_THRESHOLD_M)):  # fmt: skip
-            raise P.ParameterError(
-                P.DISTANCE_THRESHOLD.name,
-                f"each candidate's must increase strictly in {P.DISTANCE_THRESHOLD.bounds_text()}",
-            )
-        if na and (np.any(np.diff(athr[:, :na], axis=1) <= 0.0) or np.any(athr[:, :na] <= 0.0)
-                   or np.any(athr[:, :na] >= math.pi)):  # fmt: skip
-            raise P.ParameterError(P.ANGLE_THRESHOLD.name, "each candidate's must be strictly "
-                                   "increasing in (0, pi) rad")  # fmt: skip
+        _check_candidate_thresholds(dthr[:, :nd], athr[:, :na])
         fp = np.tile(template.fp, (k, 1))
         ip = np.tile(template.ip, (k, 1))
         ip[:, L.I_KB] = np.repeat(np.arange(k), n)
@@ -743,6 +734,21 @@ class GainEvaluator:
             out[rows_run] = metrics
             metrics = out
         return metrics.reshape(k, n, len(METRIC_COLUMNS))
+
+
+def _check_candidate_thresholds(dthr: np.ndarray, athr: np.ndarray) -> None:
+    """Each candidate's thresholds [K, rows - 1] / [K, cols - 1] strictly increasing within
+    their bounds; ParameterError naming the threshold otherwise."""
+    if dthr.shape[1] and (np.any(np.diff(dthr, axis=1) <= 0.0) or np.any(dthr <= 0.0)
+                          or np.any(dthr > P.MAX_DISTANCE_THRESHOLD_M)):  # fmt: skip
+        raise P.ParameterError(
+            P.DISTANCE_THRESHOLD.name,
+            f"each candidate's must increase strictly in {P.DISTANCE_THRESHOLD.bounds_text()}",
+        )
+    if athr.shape[1] and (np.any(np.diff(athr, axis=1) <= 0.0) or np.any(athr <= 0.0)
+                          or np.any(athr >= math.pi)):  # fmt: skip
+        raise P.ParameterError(P.ANGLE_THRESHOLD.name, "each candidate's must be strictly "
+                               "increasing in (0, pi) rad")  # fmt: skip
 
 
 def evaluate_gains(

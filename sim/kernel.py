@@ -330,7 +330,7 @@ def _control(world, n, j, s, dt, work, rec, scratch):  # fmt: skip
     switched = has_prev & (rule != int(st[L.S_RULE_PREV]))
     period = Period(dt, 1.0 / dt, work[W_ALPHA_D, j])
     pose = (work[W_MX, j], work[W_MY, j], work[W_MYAW, j], work[W_MTX, j], work[W_MTY, j])
-    lin, ang = _channels(st, p, q, g, (e_l, e_a, e_a_ctl, inside), has_prev, period,
+    lin, ang = _channels(st, (p, q), g, (e_l, e_a, e_a_ctl, inside), has_prev, period,
                          (work[W_LIM_L, j], work[W_LIM_A, j]), pose)  # fmt: skip
     u_l, u_a, share = _smooth(st, p, q, (switched, has_prev), g, (lin, ang, share), dt, cub)
     cfg = metrics.MetricSettings(p[L.P_TOL], p[L.P_SS_FROM], work[W_HEAD, j])
@@ -416,11 +416,12 @@ def _filter_gains(st, g, tau, dt):  # fmt: skip
 
 
 @njit(cache=True, inline="always")
-def _channels(st, p, q, g, errors, has_prev, period, limits, pose):  # fmt: skip
+def _channels(st, params, g, errors, has_prev, period, limits, pose):  # fmt: skip
     """The two channels' period by the controller's form: pure pursuit's arc (sim.pursuit;
     pose: the measured robot (x, y, yaw) and reference (x, y)), or the PID of eq. (13), (14),
     in velocity form under `velocity` smoothing, its integrals re-initialised at a change of
-    gains under `bumpless`."""
+    gains under `bumpless`. params: the robot's parameter rows (float p, integer q)."""
+    p, q = params
     if q[L.I_CTRL] == L.CTRL_PURE_PURSUIT:
         return pursuit_channels(st, p, (errors[0], errors[1]), pose, limits)
     mode = q[L.I_SMOOTH]
