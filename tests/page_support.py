@@ -85,7 +85,9 @@ def quiet_view(page: Any, log: PageLog) -> None:
     software, on the page's own thread's clock: a test that does not look at the view should not
     wait behind it (on a loaded machine each of the page's answers can take seconds). What the
     view's frame was still fetching is aborted by the unload, not failed: the log knows it."""
-    log.unloaded.update(f for f in page.frames if "/viser/" in f.url)
+    # Every frame but the page's own: the view's frame may still be on its first navigation
+    # (its url not yet /viser/...), and that navigation is aborted by the unload too.
+    log.unloaded.update(f for f in page.frames if f != page.main_frame)
     page.evaluate(
         "(() => { const v = document.getElementById('viewer');"
         " if (v.src !== 'about:blank') v.src = 'about:blank'; })()"
