@@ -43,7 +43,7 @@ export class Checks {
     box.dataset.state = r.ok ? "done" : "refused";
     this.mark([]);
     if (!r.ok) {
-      box.replaceChildren(el("p", { class: "problem", text: `Not checked: ${r.problems.join("; ")}` }));
+      box.replaceChildren(el("p", { class: "refused", text: `Not checked until the draft is valid: ${r.problems.join("; ")}` }));
       return;
     }
     const counts = { error: 0, warning: 0, info: 0 };
