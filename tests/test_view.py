@@ -357,6 +357,22 @@ def client(view: SceneView) -> Iterator[WireClient]:
     c.close()
 
 
+def test_a_view_starts_without_printing_viser_s_banner_and_rich_still_prints_after(
+    commands: Commands, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import rich
+
+    v = SceneView("quiet", commands)
+    try:
+        port = v.start()
+    finally:
+        v.stop()
+    out = capsys.readouterr().out
+    assert str(port) not in out and "Websocket" not in out, out
+    rich.print("after the start")  # the console is quiet only while a server starts
+    assert "after the start" in capsys.readouterr().out
+
+
 def test_start_returns_the_port_of_a_running_viser_server(view: SceneView) -> None:
     assert view.port > 0
     assert httpx.get(f"http://127.0.0.1:{view.port}/").status_code == 200

@@ -18,15 +18,18 @@ The geometry of the rule regions is plain functions over the thresholds (`rule_r
 
 from __future__ import annotations
 
+import contextlib
 import math
 import threading
 import time
+import warnings
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import rich
 import viser
 
 __all__ = [
@@ -78,6 +81,23 @@ _UAV_COLOR = (220, 60, 40)
 _ERROR_COLOR = (240, 160, 0)
 _REGION_COLOR = (120, 120, 140)
 _LIT_COLOR = (60, 200, 90)
+
+
+_BANNER_LOCK = threading.Lock()
+
+
+@contextlib.contextmanager
+def _banner_quiet() -> Iterator[None]:
+    """viser 1.1.1 prints a banner of its ports on every start, verbose or not (rich.print on
+    the global console): quiet while a server starts, so that a lesson's log says what
+    happened, not 60 boxes of ports. Nothing else in this process prints through rich."""
+    console = rich.get_console()
+    with _BANNER_LOCK:
+        was, console.quiet = console.quiet, True
+        try:
+            yield
+        finally:
+            console.quiet = was
 
 
 @dataclass(frozen=True)
@@ -295,9 +315,10 @@ class SceneView:
                 self._uav_z, self._last_state, self._dragging = None, None, False
                 self._last_slow_update = -math.inf
                 self._framed.clear()
-                self._server = viser.ViserServer(
-                    host=self._host, port=0, label=f"session {self.session_id}", verbose=False
-                )
+                with _banner_quiet():
+                    self._server = viser.ViserServer(
+                        host=self._host, port=0, label=f"session {self.session_id}", verbose=False
+                    )
                 self._build_scene(self._server)
                 self._build_gui(self._server)
                 self._draw_rules()
@@ -452,7 +473,9 @@ class SceneView:
         self._framed[client.client_id] = ((target, distance), now)
         d = np.asarray(FOLLOW_DIRECTION, np.float64)
         position = target + d / np.linalg.norm(d) * distance
-        with client.atomic():
+        with client.atomic(), warnings.catch_warnings():
+            # A client that left since this frame began: its camera is simply not moved.
+            warnings.filterwarnings("ignore", "Queued a .* on a closed connection")
             cam.up_direction = (0.0, 0.0, 1.0)
             cam.position = tuple(position)
             cam.look_at = tuple(target)

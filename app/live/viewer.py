@@ -303,8 +303,8 @@ async def _pump(
                     await downstream.send_bytes(data)
                 else:
                     await downstream.send_text(data)
-        except websockets.ConnectionClosed:
-            pass
+        except (websockets.ConnectionClosed, WebSocketDisconnect):
+            pass  # either side went away: the code below says which
         code = upstream.close_code
         return (code, upstream.close_reason or "") if code is not None else (_GOING_AWAY, "")
 
@@ -314,7 +314,9 @@ async def _pump(
     for task in pending:
         task.cancel()
     await asyncio.gather(*pending, return_exceptions=True)
-    finished = done.pop()
+    finished = up if up in done else done.pop()
+    for task in done - {finished}:
+        task.exception()  # both ended at once: the other's end is known, never left unread
     cut: _Cut | None = None
     try:
         code, reason = finished.result()
