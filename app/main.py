@@ -25,6 +25,7 @@ from app.live.downloads import Downloads
 from app.live.loop import TickLoop
 from app.live.sessions import SessionManager, UnknownSession
 from app.live.telemetry import TelemetryHub
+from app.memory import return_large_blocks
 from app.middleware import (
     BodySizeLimit,
     HeadAsGet,
@@ -209,6 +210,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             # A thread waking for its tick waits for the GIL up to the switch interval (5 ms
             # by default) while another thread runs Python: keep it a small share of a period.
             sys.setswitchinterval(min(sys.getswitchinterval(), settings.live_dt_s / 20))
+            return_large_blocks()  # a lesson's busiest minute is not kept (app/memory.py)
             app.state.live, app.state.hub, app.state.loop = manager, hub, loop
             app.state.downloads = Downloads(settings.log_download_processes,
                                             settings.log_downloads_open)  # fmt: skip

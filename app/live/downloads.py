@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from app.live.runlog import N_LOG, csv_pieces, mcap_pieces
+from app.memory import return_large_blocks
 
 PIECE_BYTES = 256 * 1024
 """A built file goes out in pieces of this size."""
@@ -59,6 +60,7 @@ def _worker_started(parent_pid: int) -> None:
     """In each worker process: at the lowest CPU priority (the server's tick comes first on a
     busy machine), and ended when the server's process is gone (however it ended)."""
     os.nice(19)
+    return_large_blocks()  # each file built is a few large blocks, freed when sent
 
     def watch() -> None:
         while os.getppid() == parent_pid:

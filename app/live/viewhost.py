@@ -34,6 +34,8 @@ from concurrent.futures import ThreadPoolExecutor
 from types import SimpleNamespace
 from typing import Any, cast
 
+from app.memory import return_large_blocks
+
 log = logging.getLogger("expertpid.live")
 
 __all__ = ["HOST_NICE", "HOST_SHARE", "RemoteView", "ViewHost", "view_frame"]
@@ -358,6 +360,7 @@ def host_main(conn: Any, parent_pid: int, factory: Any, period_s: float) -> None
 
     with contextlib.suppress(OSError):
         os.nice(HOST_NICE)
+    return_large_blocks()
     logging.basicConfig(level=logging.WARNING)
     send_lock = threading.Lock()
     feeders: dict[str, ViewFeeder] = {}
