@@ -76,13 +76,12 @@ def children_figures(pid: int) -> tuple[float, float]:
 
 
 def log_mb(server: Any) -> float:
-    """What the victims' run logs hold [MB]: whole chunks of rows (app.live.runlog), the
-    memory that grows by design until each log keeps its EXPERTPID_LOG_MINUTES."""
-    from app.live.runlog import CHUNK_ROWS, N_LOG
+    """What the victims' run logs hold in memory [MB]: the chunk each is filling (the full
+    ones are in its log file on disk, app.live.runlog)."""
+    from app.live.runlog import CHUNK_BYTES
 
     rows = [server.http.get(f"/api/sessions/{s}").json()["log"]["rows"] for s in server.sessions]
-    chunks = sum(-(-int(r) // CHUNK_ROWS) for r in rows)
-    return chunks * CHUNK_ROWS * N_LOG * 8 / 2**20
+    return sum(CHUNK_BYTES for r in rows if int(r) > 0) / 2**20
 
 
 # --- viser's wire format (what a browser sends and reads) ------------------------------------
@@ -483,9 +482,9 @@ def print_soak(r: dict[str, Any]) -> None:
     grown = r["rss_mb_end"] - r["rss_mb_start"]
     logs = r["log_mb_end"] - r["log_mb_start"]
     print(
-        f"  of the RSS growth ({grown:.0f} MB), the victims' run logs {logs:.0f} MB "
-        f"({r['log_mb_start']:.0f} -> {r['log_mb_end']:.0f} MB; they grow until each keeps "
-        f"EXPERTPID_LOG_MINUTES), the rest {grown - logs:.0f} MB"
+        f"  of the RSS growth ({grown:.0f} MB), the victims' run logs in memory {logs:.0f} MB "
+        f"({r['log_mb_start']:.0f} -> {r['log_mb_end']:.0f} MB: the chunk each is filling), "
+        f"the rest {grown - logs:.0f} MB"
     )
     print(
         f"  child processes (3D views' host, run-log builders): RSS "

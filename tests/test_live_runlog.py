@@ -7,8 +7,9 @@ import csv
 import io
 
 import numpy as np
+import pytest
 
-from app.live.runlog import CHUNK_ROWS, RunLog, write_csv
+from app.live.runlog import CHUNK_BYTES, CHUNK_ROWS, SPARE_CHUNKS, LogMovedOn, RunLog, write_csv
 from sim import layout as L
 
 
@@ -27,7 +28,7 @@ def test_the_log_keeps_the_last_rows_and_says_it_dropped_some() -> None:
     kept = log.rows()
     assert len(log) == len(kept) == 3000 and log.truncated()
     assert np.array_equal(kept[:, L.R_T], np.arange(2000, 5000) * 0.02)
-    assert sum(len(c) for c in log._chunks) <= 3000 + 2 * CHUNK_ROWS  # memory is bounded
+    assert log.in_memory_rows() <= CHUNK_ROWS  # the full chunks are on disk
     log.clear()
     assert len(log) == 0 and not log.truncated()
 
@@ -39,3 +40,68 @@ def test_the_csv_names_each_rows_rule_with_the_table_in_force_then() -> None:
     read = list(csv.DictReader(io.StringIO(write_csv(log.rows(), log.names))))
     assert [r["rule_name"] for r in read] == ["far", "far", "right", "right"]
     assert list(read[0])[: len(L.REC_FIELDS)] == list(L.REC_FIELDS)
+
+
+def _appended(log: RunLog, t0: int, n: int, piece: int = 37) -> None:
+    names = log.names_index(("a", "b"))
+    for k in range(t0, t0 + n, piece):
+        log.append(rows(k, min(piece, t0 + n - k)), names, (0.5, -0.5), 2.0)
+
+
+def test_a_long_log_keeps_one_chunk_in_memory_and_the_rest_on_disk_in_its_bound() -> None:
+    log = RunLog(max_rows=3000)
+    _appended(log, 0, 20 * CHUNK_ROWS + 123)
+    kept = log.rows()
+    # The last 3,000 rows in order, as the appended rows say (not read back through the log).
+    assert np.array_equal(
+        kept[:, L.R_T], np.arange(20 * CHUNK_ROWS + 123 - 3000, 20 * CHUNK_ROWS + 123) * 0.02
+    )
+    assert np.all(kept[:, L.N_REC + 1] == 0.5) and np.all(kept[:, L.N_REC + 3] == 2.0)
+    assert log.in_memory_rows() == CHUNK_ROWS  # one chunk, being filled
+    slots = -(-3000 // CHUNK_ROWS) + 1 + SPARE_CHUNKS
+    assert 0 < log.disk_bytes() <= slots * CHUNK_BYTES  # the file is a ring, it does not grow
+    view = log.view()
+    assert view.first_t() == kept[0, L.R_T] and view.last_t() == kept[-1, L.R_T]
+
+
+def test_a_view_reads_its_rows_as_the_log_runs_on_and_is_refused_once_written_over() -> None:
+    log = RunLog(max_rows=2 * CHUNK_ROWS)
+    _appended(log, 0, 3 * CHUNK_ROWS + 10)
+    view = log.view()
+    before = view.rows()
+    # The tick runs on: its spare slots keep the view's chunks readable for a while ...
+    _appended(log, 3 * CHUNK_ROWS + 10, (SPARE_CHUNKS - 1) * CHUNK_ROWS)
+    assert np.array_equal(view.rows(), before)
+    # ... and then they are written over: refused, never answered with other rows.
+    _appended(log, (SPARE_CHUNKS + 2) * CHUNK_ROWS + 10, 4 * CHUNK_ROWS)
+    with pytest.raises(LogMovedOn):
+        view.rows()
+    assert log.view().rows()[-1, L.R_T] == ((SPARE_CHUNKS + 6) * CHUNK_ROWS + 9) * 0.02
+
+
+def test_after_a_reset_the_log_reads_the_new_run_only() -> None:
+    log = RunLog(max_rows=3 * CHUNK_ROWS)
+    _appended(log, 0, 5 * CHUNK_ROWS)
+    log.clear()
+    _appended(log, 10_000, 2 * CHUNK_ROWS + 5)
+    assert np.array_equal(
+        log.rows()[:, L.R_T], np.arange(10_000, 10_000 + 2 * CHUNK_ROWS + 5) * 0.02
+    )
+
+
+def test_a_download_of_a_view_written_over_is_a_503_and_gives_its_place_back() -> None:
+    from app.api.sessions import _log_blocks
+    from app.errors import ApiError
+    from app.live.downloads import Downloads
+
+    log = RunLog(max_rows=CHUNK_ROWS)
+    _appended(log, 0, 2 * CHUNK_ROWS)
+    view = log.view()
+    _appended(log, 2 * CHUNK_ROWS, (SPARE_CHUNKS + 4) * CHUNK_ROWS)
+    downloads = Downloads(open_at_once=1)
+    downloads.admit()
+    with pytest.raises(ApiError) as refused:
+        _log_blocks(view, downloads)
+    assert refused.value.status == 503 and "moved on" in refused.value.problems[0]
+    downloads.admit()  # its place was given back: a second download is admitted
+    assert np.array_equal(np.concatenate(_log_blocks(log.view(), downloads)), log.rows())

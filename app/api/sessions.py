@@ -16,6 +16,7 @@ from concurrent.futures import Future
 from dataclasses import replace
 from typing import Annotated, Any, TypeVar
 
+import numpy as np
 from fastapi import APIRouter, Depends, Query, Request, Response, WebSocket
 from fastapi.responses import StreamingResponse
 from pydantic import BaseModel, ConfigDict, Field
@@ -37,6 +38,7 @@ from app.errors import BODY_RESPONSES, COMMON_RESPONSES, ApiError, Problem, prob
 from app.flights import MAX_UPLOAD_INFLATED_BYTES, parse_flight
 from app.live.cases import LiveSettings
 from app.live.downloads import Busy, Downloads
+from app.live.runlog import LogMovedOn, LogView
 from app.live.sessions import (
     MAX_RTF,
     MIN_RTF,
@@ -607,9 +609,27 @@ def _downloads(request: Request) -> Downloads:
     return downloads
 
 
+def _log_blocks(log: LogView, downloads: Downloads) -> list[np.ndarray]:
+    """The rows of a session's newest run-log view, copied now for an admitted download (503
+    in the rare case that its log file moved past them while they were read: a newer view
+    has them)."""
+    try:
+        return list(log.blocks())
+    except LogMovedOn:
+        downloads.give_back()
+        raise ApiError(
+            503, ["(request): the run log moved on while it was read; try again"],
+            {"Retry-After": "1"},
+        ) from None  # fmt: skip
+
+
 LOG_RESPONSES: dict[int | str, dict[str, Any]] = {
     **NOT_FOUND,
-    503: {"model": Problem, "description": "Many downloads are under way (Retry-After)"},
+    503: {
+        "model": Problem,
+        "description": "Many downloads are under way, or the log moved on while it was read "
+        "(Retry-After)",
+    },
 }
 
 
@@ -624,7 +644,7 @@ async def log_csv(session_id: str, m: Manager, request: Request) -> Response:
     downloads = _downloads(request)
     log = info.view.log
     return StreamingResponse(
-        downloads.stream("csv", list(log.blocks()), log.names),
+        downloads.stream("csv", _log_blocks(log, downloads), log.names),
         media_type="text/csv",
         headers=_log_headers(m, info, "csv"),
     )
@@ -656,7 +676,9 @@ async def log_mcap(
     vehicle = info.record.settings.options.to_run_spec().vehicle if profile == "ros2" else None
     kind = "ros2" if profile == "ros2" else "mcap"
     return StreamingResponse(
-        downloads.stream(kind, list(log.blocks()), log.names, _provenance(m, info), vehicle),
+        downloads.stream(
+            kind, _log_blocks(log, downloads), log.names, _provenance(m, info), vehicle
+        ),
         media_type="application/octet-stream",
         headers=_log_headers(m, info, "mcap"),
     )

@@ -86,6 +86,10 @@ class Downloads:
             raise Busy(f"{self.active} run-log downloads are under way")
         self.active += 1
 
+    def give_back(self) -> None:
+        """An admitted download that ends before its stream began."""
+        self.active -= 1
+
     def _executor(self) -> ProcessPoolExecutor:
         if self._pool is None:
             # spawn: a fork of this process (its threads, the tick's among them) is unsafe.

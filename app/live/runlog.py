@@ -5,13 +5,26 @@ channels with JSON schemas, the provenance in the file's metadata) for Foxglove.
 The tick appends to a `RunLog`; readers get a `LogView` of it (`RunLog.view()`, O(chunks)):
 rows already written are never written again (a chunk is filled once, and a reset starts new
 chunks), so a view shares the chunks without a copy and stays valid while the tick runs on.
-The files are written in pieces (`csv_pieces`, `mcap_pieces`), to be streamed out."""
+The files are written in pieces (`csv_pieces`, `mcap_pieces`), to be streamed out.
+
+Only the chunk being filled is in memory. A full chunk goes to the session's log file (`Ring`:
+an anonymous temporary file, one per session that has run, its space given back when the
+session is gone) in slot `id % slots`; the slots are the chunks kept plus `SPARE_CHUNKS`, so
+a view's chunks stay readable until that many more were written after them (at 50 Hz, 80 s of
+simulated time: a download copies its rows within milliseconds of taking its view). A read
+of a chunk whose slot was written again meanwhile is refused (`LogMovedOn`), never answered
+with other rows. So 60 sessions keep their 5 minutes in 18 MB of memory instead of 290 MB,
+and a longer EXPERTPID_LOG_MINUTES costs disk, not memory."""
 
 from __future__ import annotations
 
 import csv
 import io
 import json
+import math
+import os
+import tempfile
+import weakref
 from collections.abc import Iterable, Iterator, Sequence
 from typing import Any, NamedTuple
 
@@ -30,21 +43,87 @@ X_OFF_X = L.N_REC + 1
 X_OFF_Y = L.N_REC + 2
 X_UAV_Z = L.N_REC + 3
 N_LOG = L.N_REC + 4
+ROW_BYTES = N_LOG * 8
+CHUNK_BYTES = CHUNK_ROWS * ROW_BYTES
+SPARE_CHUNKS = 4
+"""Slots of a session's log file beyond the chunks it keeps (see the module's text)."""
+
+
+class LogMovedOn(Exception):
+    """The chunk asked for was written over since the view was taken (read a newer view)."""
+
+
+class Ring:
+    """A session's full chunks on disk: chunk `id` in slot `id % slots` of an anonymous file.
+
+    The tick writes (`put`), readers read (`read`) from any thread; `writing` (the chunks
+    begun) is raised before a slot is written, and a read checks it after its bytes are in."""
+
+    def __init__(self, slots: int) -> None:
+        self.slots = slots
+        self._fd, path = tempfile.mkstemp(prefix="expertpid-log-")
+        os.unlink(path)  # anonymous: its space is given back when the descriptor is closed
+        weakref.finalize(self, os.close, self._fd)  # when the last view of it is gone
+        self.writing = 0  # chunks begun: ids 0 .. writing-1
+
+    def put(self, chunk: np.ndarray) -> int:
+        """Write a full chunk; its id."""
+        k = self.writing
+        self.writing = k + 1  # before the bytes: a read of the slot's old chunk now fails
+        data, at = np.ascontiguousarray(chunk).data.cast("B"), (k % self.slots) * CHUNK_BYTES
+        while data:
+            n = os.pwrite(self._fd, data, at)
+            data, at = data[n:], at + n
+        return k
+
+    def read(self, k: int, r0: int, r1: int) -> np.ndarray:
+        """Rows r0:r1 of chunk k (a new array), or LogMovedOn."""
+        if self.writing - 1 - k >= self.slots:
+            raise LogMovedOn(f"chunk {k} of the run log was written over")
+        raw = os.pread(
+            self._fd, (r1 - r0) * ROW_BYTES, (k % self.slots) * CHUNK_BYTES + r0 * ROW_BYTES
+        )
+        if self.writing - 1 - k >= self.slots:  # written over while it was read
+            raise LogMovedOn(f"chunk {k} of the run log was written over")
+        return np.frombuffer(raw, np.float64).reshape(r1 - r0, N_LOG)
+
+    def disk_bytes(self) -> int:
+        return os.fstat(self._fd).st_size
+
+
+class Spilled(NamedTuple):
+    """A full chunk in its session's log file."""
+
+    ring: Ring
+    id: int
+
+
+Chunk = np.ndarray | Spilled
+
+
+def _rows(chunk: Chunk, r0: int, r1: int) -> np.ndarray:
+    """Rows r0:r1 of a chunk, in memory or on disk (a copy either way)."""
+    if isinstance(chunk, Spilled):
+        return chunk.ring.read(chunk.id, r0, r1)
+    return chunk[r0:r1].copy()
 
 
 class RunLog:
     """Rows of records (sim.layout.REC_FIELDS) plus the UAV's pose and the rule names in force,
-    in chunks; only the last max_rows are kept (memory: at most max_rows + two chunks)."""
+    in chunks; only the last max_rows are kept (memory: the chunk being filled; the full ones
+    are in the session's log file, `Ring`)."""
 
     def __init__(self, max_rows: int) -> None:
         if max_rows < 1:
             raise ValueError("a run log keeps at least one row")
         self.max_rows = max_rows
         self.names: list[tuple[str, ...]] = []
+        self._ring: Ring | None = None  # opened when the first chunk is full
         self.clear()
 
     def clear(self) -> None:
-        self._chunks: list[np.ndarray] = []
+        self._chunks: list[Chunk] = []
+        self._current = np.empty((0, N_LOG))  # the chunk being filled (the last of _chunks)
         self._fill = CHUNK_ROWS  # rows used in the last chunk (full: start a new one)
         self._total = 0  # rows held in the chunks
         self.dropped = 0  # rows dropped from the front since the last clear
@@ -64,30 +143,43 @@ class RunLog:
         i = 0
         while i < n:
             if self._fill == CHUNK_ROWS:
-                self._chunks.append(np.empty((CHUNK_ROWS, N_LOG)))
+                self._current = np.empty((CHUNK_ROWS, N_LOG))
+                self._chunks.append(self._current)
                 self._fill = 0
             take = min(n - i, CHUNK_ROWS - self._fill)
-            rows = self._chunks[-1][self._fill : self._fill + take]
+            rows = self._current[self._fill : self._fill + take]
             rows[:, : L.N_REC] = rec[i : i + take]
             rows[:, X_NAMES : X_OFF_Y + 1] = (names, *offset)
             rows[:, X_UAV_Z] = uav_z[i : i + take] if isinstance(uav_z, np.ndarray) else uav_z
             self._fill += take
             self._total += take
             i += take
+            if self._fill == CHUNK_ROWS:
+                self._spill()
         while self._total - CHUNK_ROWS >= self.max_rows:
             self._chunks.pop(0)
             self._total -= CHUNK_ROWS
             self.dropped += CHUNK_ROWS
+
+    def _spill(self) -> None:
+        """The last chunk is full: to the session's log file (views keep the array they hold)."""
+        if self._ring is None:
+            self._ring = Ring(math.ceil(self.max_rows / CHUNK_ROWS) + 1 + SPARE_CHUNKS)
+        self._chunks[-1] = Spilled(self._ring, self._ring.put(self._current))
+
+    def in_memory_rows(self) -> int:
+        """Rows of chunks held in memory (the one being filled): at most CHUNK_ROWS."""
+        return sum(len(c) for c in self._chunks if isinstance(c, np.ndarray))
+
+    def disk_bytes(self) -> int:
+        return self._ring.disk_bytes() if self._ring is not None else 0
 
     def __len__(self) -> int:
         return min(self._total, self.max_rows)
 
     def rows(self) -> np.ndarray:
         """A copy of the rows kept, oldest first: [n, N_LOG]."""
-        if not self._chunks:
-            return np.empty((0, N_LOG))
-        out = np.concatenate(self._chunks)[: self._total]
-        return out[-self.max_rows :].copy()
+        return self.view().rows()
 
     def truncated(self) -> bool:
         return self.dropped > 0 or self._total > self.max_rows
@@ -102,7 +194,7 @@ class LogView(NamedTuple):
     """A run log as it stood at one tick: its chunks (shared, never written again below
     `total`), the rows they hold and the rule names in force."""
 
-    chunks: tuple[np.ndarray, ...]
+    chunks: tuple[Chunk, ...]
     total: int  # rows held in the chunks
     max_rows: int
     names: tuple[tuple[str, ...], ...]
@@ -121,23 +213,24 @@ class LogView(NamedTuple):
         """Simulation time of the first row kept."""
         if not len(self):
             return None
-        skip = self._skip()
-        return float(self.chunks[skip // CHUNK_ROWS][skip % CHUNK_ROWS, L.R_T])
+        c, r = divmod(self._skip(), CHUNK_ROWS)
+        return float(_rows(self.chunks[c], r, r + 1)[0, L.R_T])
 
     def last_t(self) -> float | None:
         if not len(self):
             return None
-        last = self.total - 1
-        return float(self.chunks[last // CHUNK_ROWS][last % CHUNK_ROWS, L.R_T])
+        c, r = divmod(self.total - 1, CHUNK_ROWS)
+        return float(_rows(self.chunks[c], r, r + 1)[0, L.R_T])
 
     def blocks(self, rows: int = CHUNK_ROWS) -> Iterator[np.ndarray]:
-        """The rows kept, oldest first, in blocks of at most `rows` (copies)."""
+        """The rows kept, oldest first, in blocks of at most `rows` (copies; LogMovedOn when
+        the session's log file has moved past a chunk of this view)."""
         skip, end = self._skip(), self.total
         i = skip
         while i < end:
             c, r = divmod(i, CHUNK_ROWS)
             take = min(rows, CHUNK_ROWS - r, end - i)
-            yield self.chunks[c][r : r + take].copy()
+            yield _rows(self.chunks[c], r, r + take)
             i += take
 
     def rows(self) -> np.ndarray:
