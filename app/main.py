@@ -22,6 +22,7 @@ from app.csp import policy_for
 from app.errors import StrictJSONResponse, install_error_handlers
 from app.exercises import ResultsBook, load_exercises
 from app.live.downloads import Downloads
+from app.live.gcwatch import GcPauses
 from app.live.loop import TickLoop
 from app.live.sessions import SessionManager, UnknownSession
 from app.live.telemetry import TelemetryHub
@@ -211,6 +212,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             # by default) while another thread runs Python: keep it a small share of a period.
             sys.setswitchinterval(min(sys.getswitchinterval(), settings.live_dt_s / 20))
             return_large_blocks()  # a lesson's busiest minute is not kept (app/memory.py)
+            app.state.gc_pauses = gc_pauses = GcPauses()
+            gc_pauses.install()
             app.state.live, app.state.hub, app.state.loop = manager, hub, loop
             app.state.downloads = Downloads(settings.log_download_processes,
                                             settings.log_downloads_open)  # fmt: skip
@@ -220,6 +223,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 yield
             finally:
                 loop.stop()
+                gc_pauses.remove()
                 manager.close_all()
                 app.state.downloads.close()
                 if view_host is not None:

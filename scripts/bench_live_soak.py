@@ -423,7 +423,7 @@ def soak(server: Any, minutes: float, attack: bool) -> dict[str, Any]:
             "log_mb_start": log0, "log_mb_end": log_mb(server),
             "children_rss_mb_start": kids0[0], "children_rss_mb_end": kids[0],
             "children_cpu_cores": kids_cpu,
-            "publisher": stats["publisher"], "downloads": stats["downloads"],
+            "publisher": stats["publisher"], "downloads": stats["downloads"], "gc": stats["gc"],
             "load_average_1min": os.getloadavg()[0],
             "attacks": [f"{kind}: {done}" for kind, _, _, done in attacks],
             "by_attack": per_attack}  # fmt: skip
@@ -492,6 +492,15 @@ def print_soak(r: dict[str, Any]) -> None:
         f"{r['children_cpu_cores']:.2f} cores"
     )
     print(f"  publisher {r['publisher']}; downloads {r['downloads']}")
+    g = r["gc"]
+    print(
+        "  garbage collections (generations 0 / 1 / 2): "
+        + ", ".join(
+            f"{int(n)} x, max {m:.1f} ms"
+            for n, m in zip(g["collections"], g["max_ms"], strict=True)
+        )
+        + f"; {sum(g['total_ms']) / 1e3:.1f} s in all"
+    )
     for a in r["attacks"]:
         print(f"  attack {a}")
     for kind, f in r["by_attack"].items():

@@ -337,3 +337,8 @@ def test_nothing_sent_above_stopped_the_loop(server: LiveServer, http: httpx.Cli
     loop = server.app.state.loop
     stats = http.get("/api/live/stats").json()
     assert loop.running and stats["errors"] == 0 and stats["ticks"] > 100
+    # The collections it counted are some of those the interpreter counts since it started.
+    import gc
+
+    for g, counted in enumerate(stats["gc"]["collections"]):
+        assert counted <= gc.get_stats()[g]["collections"]

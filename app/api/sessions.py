@@ -161,6 +161,10 @@ class LiveStats(BaseModel):
         "and dropped (replaced before they were drawn)"
     )
     downloads: dict[str, int] = Field(description="run-log downloads: active, served, refused")
+    gc: dict[str, list[float]] = Field(
+        description="the interpreter's garbage collections since the start, per generation "
+        "(0, 1, 2): collections, total_ms, max_ms (each holds every thread, the tick's too)"
+    )
 
 
 def get_manager(request: Request) -> SessionManager:
@@ -739,4 +743,5 @@ async def live_stats(
                    "view_commands_dropped": m.view_commands_dropped, **m.view_counts()},
         downloads={"active": downloads.active, "served": downloads.served,
                    "refused": downloads.refused},
+        gc=request.app.state.gc_pauses.stats(),
     )  # fmt: skip
