@@ -22,7 +22,7 @@ from app.csp import policy_for
 from app.errors import StrictJSONResponse, install_error_handlers
 from app.exercises import ResultsBook, load_exercises
 from app.live.downloads import Downloads
-from app.live.gcwatch import GcPauses
+from app.live.gcwatch import GcPauses, freeze_startup_heap
 from app.live.loop import TickLoop
 from app.live.sessions import SessionManager, UnknownSession
 from app.live.telemetry import TelemetryHub
@@ -139,7 +139,10 @@ def _install_guards(app: FastAPI, settings: Settings) -> None:
     app.build_middleware_stack = build_guarded  # type: ignore[method-assign]
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
+def create_app(settings: Settings | None = None, *, own_process: bool = False) -> FastAPI:
+    """own_process: the app is its process's only tenant (`expertpid serve`), so the heap its
+    start made may be frozen out of the garbage collector's walks (app/live/gcwatch.py); an
+    app among others (tests, embedding) leaves the collector as it is."""
     settings = settings or Settings()
     problems = check_settings(settings)
     if problems:
@@ -218,6 +221,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             app.state.downloads = Downloads(settings.log_download_processes,
                                             settings.log_downloads_open)  # fmt: skip
             manager.start_threads()
+            if own_process:
+                freeze_startup_heap()  # full collections walk only what sessions make
             loop.start()
             try:
                 yield

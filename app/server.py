@@ -130,7 +130,7 @@ def serve(host: str | None = None, port: int | None = None, db_url: str | None =
             "X-Forwarded-For is believed in EXPERTPID_TRUSTED_PROXIES",
             file=sys.stderr,
         )
-    app = create_app(settings)
+    app = create_app(settings, own_process=True)
     server = uvicorn.Server(uvicorn_config(app, settings))
     try:
         server.run()

@@ -3,7 +3,12 @@
 from __future__ import annotations
 
 import gc
+import subprocess
+import sys
 import time
+from pathlib import Path
+
+from live_support import ServedProcess
 
 from app.live.gcwatch import GcPauses
 
@@ -26,3 +31,26 @@ def test_a_full_collection_is_counted_in_its_generation_within_the_time_it_took(
     assert 0.0 < took <= elapsed_ms + 1e-3  # measured inside the call gc.collect timed outside
     assert after["max_ms"][2] >= took - 1e-3
     assert pauses not in gc.callbacks  # removed: the collector no longer calls it
+
+
+def test_serve_freezes_its_start_out_of_the_collections_walks(tmp_path: Path) -> None:
+    # What a fresh interpreter holds once it has imported the app: the bulk of the start.
+    imported = subprocess.run(
+        [sys.executable, "-c", "import gc, app.main; print(len(gc.get_objects()))"],
+        capture_output=True, text=True, check=True,
+    )  # fmt: skip
+    with ServedProcess(tmp_path) as server, server.client() as http:
+        stats = http.get("/api/live/stats").json()
+    assert stats["gc"]["frozen"][0] >= 0.9 * int(imported.stdout)
+
+
+def test_garbage_made_after_the_freeze_is_still_collected() -> None:
+    script = (
+        "import gc\n"
+        "from app.live.gcwatch import freeze_startup_heap\n"
+        "frozen = freeze_startup_heap()\n"
+        "a = []; b = [a]; a.append(b); del a, b\n"  # a cycle made after the freeze
+        "print(frozen == gc.get_freeze_count(), gc.collect() >= 2)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["True", "True"]

@@ -342,3 +342,4 @@ def test_nothing_sent_above_stopped_the_loop(server: LiveServer, http: httpx.Cli
 
     for g, counted in enumerate(stats["gc"]["collections"]):
         assert counted <= gc.get_stats()[g]["collections"]
+    assert stats["gc"]["frozen"] == [0.0]  # an app among others leaves the collector alone

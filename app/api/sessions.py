@@ -163,7 +163,8 @@ class LiveStats(BaseModel):
     downloads: dict[str, int] = Field(description="run-log downloads: active, served, refused")
     gc: dict[str, list[float]] = Field(
         description="the interpreter's garbage collections since the start, per generation "
-        "(0, 1, 2): collections, total_ms, max_ms (each holds every thread, the tick's too)"
+        "(0, 1, 2): collections, total_ms, max_ms (each holds every thread, the tick's too); "
+        "frozen: the objects of the server's start that collections do not walk"
     )
 
 

@@ -1,6 +1,13 @@
 """The interpreter's garbage collections as the live side sees them: each holds the lock
 every thread needs (the tick's among them), so their count and length per generation are
-part of the live figures (`GET /api/live/stats`, `gc`)."""
+part of the live figures (`GET /api/live/stats`, `gc`).
+
+A full collection walks every object the process holds, and a server holds about 300,000
+of its own before its first session (numpy, numba, FastAPI, viser, the knowledge base): one
+took 186 ms, four ticks' worth at 50 Hz, each time the long-lived objects had grown by a
+quarter. `freeze_startup_heap()` moves what the start made into the collector's permanent
+generation, which it no longer walks (after it: 0.0 ms). Garbage made later is collected as
+before."""
 
 from __future__ import annotations
 
@@ -8,6 +15,14 @@ import gc
 import threading
 import time
 from typing import Any
+
+
+def freeze_startup_heap() -> int:
+    """Collect once, then leave every object alive now out of later collections (gc.freeze);
+    the number of objects frozen."""
+    gc.collect()
+    gc.freeze()
+    return gc.get_freeze_count()
 
 
 class GcPauses:
@@ -43,4 +58,5 @@ class GcPauses:
         with self._lock:
             return {"collections": [float(c) for c in self.count],
                     "total_ms": [round(t, 3) for t in self.total_ms],
-                    "max_ms": [round(t, 3) for t in self.max_ms]}  # fmt: skip
+                    "max_ms": [round(t, 3) for t in self.max_ms],
+                    "frozen": [float(gc.get_freeze_count())]}  # fmt: skip

@@ -34,6 +34,7 @@ from concurrent.futures import ThreadPoolExecutor
 from types import SimpleNamespace
 from typing import Any, cast
 
+from app.live.gcwatch import freeze_startup_heap
 from app.memory import return_large_blocks
 
 log = logging.getLogger("expertpid.live")
@@ -361,6 +362,7 @@ def host_main(conn: Any, parent_pid: int, factory: Any, period_s: float) -> None
     with contextlib.suppress(OSError):
         os.nice(HOST_NICE)
     return_large_blocks()
+    freeze_startup_heap()  # viser and numpy's objects are not walked by every full collection
     logging.basicConfig(level=logging.WARNING)
     send_lock = threading.Lock()
     feeders: dict[str, ViewFeeder] = {}
