@@ -113,6 +113,20 @@ def _check(cases: Sequence[Case]) -> None:
             raise ValueError("the numpy reference runs the bench's configuration only")
 
 
+def _two_sines(
+    tp: np.ndarray, base: int, first: int, t: float, out: np.ndarray, a: np.ndarray, b: np.ndarray
+) -> None:
+    """out = tp[base] + A1 sin(w1 t + p1) + A2 sin(w2 t + p2), the amplitude, rate and phase
+    of the two sines in tp[first : first + 6] (a, b: scratch)."""
+    for scratch, k in ((a, first), (b, first + 3)):
+        np.multiply(tp[k + 1], t, out=scratch)
+        scratch += tp[k + 2]
+        np.sin(scratch, out=scratch)
+        scratch *= tp[k]
+    np.add(tp[base], a, out=out)
+    out += b
+
+
 def run(cases: Sequence[Case], n_steps: int) -> dict[str, np.ndarray]:
     """Step the cases n_steps periods; return the final pose and the metric accumulators."""
     _check(cases)
@@ -162,26 +176,8 @@ def run(cases: Sequence[Case], n_steps: int) -> dict[str, np.ndarray]:
     for k in range(n_steps):
         t = k * dt
         # the UAV: two sines per axis
-        np.multiply(tp[3], t, out=a)
-        a += tp[4]
-        np.sin(a, out=a)
-        a *= tp[2]
-        np.multiply(tp[6], t, out=b)
-        b += tp[7]
-        np.sin(b, out=b)
-        b *= tp[5]
-        np.add(tp[0], a, out=tx)
-        tx += b
-        np.multiply(tp[9], t, out=a)
-        a += tp[10]
-        np.sin(a, out=a)
-        a *= tp[8]
-        np.multiply(tp[12], t, out=b)
-        b += tp[13]
-        np.sin(b, out=b)
-        b *= tp[11]
-        np.add(tp[1], a, out=ty)
-        ty += b
+        _two_sines(tp, 0, 2, t, tx, a, b)
+        _two_sines(tp, 1, 8, t, ty, a, b)
         # errors
         np.subtract(tx, x, out=a)
         np.subtract(ty, y, out=b)
