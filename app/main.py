@@ -17,6 +17,7 @@ from pydantic import BaseModel
 
 from app.access import announce_mode
 from app.api import compare, exercises, health, kb_check, kbs, meta, sessions, tune, whoami
+from app.api.kb_check import CheckWorkers
 from app.clients import ClientIdentity, ClientIds, Holdings, announce_ids
 from app.csp import policy_for
 from app.errors import StrictJSONResponse, install_error_handlers
@@ -220,6 +221,7 @@ def create_app(settings: Settings | None = None, *, own_process: bool = False) -
             app.state.live, app.state.hub, app.state.loop = manager, hub, loop
             app.state.downloads = Downloads(settings.log_download_processes,
                                             settings.log_downloads_open)  # fmt: skip
+            app.state.check_workers = CheckWorkers()
             manager.start_threads()
             if own_process:
                 freeze_startup_heap()  # full collections walk only what sessions make
@@ -231,6 +233,7 @@ def create_app(settings: Settings | None = None, *, own_process: bool = False) -
                 gc_pauses.remove()
                 manager.close_all()
                 app.state.downloads.close()
+                app.state.check_workers.close()
                 if view_host is not None:
                     view_host.close()
         finally:

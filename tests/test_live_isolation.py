@@ -246,6 +246,75 @@ def test_twenty_real_mcap_downloads_at_once_do_not_slow_the_ticks(tmp_path: Path
         assert http.get("/api/live/stats").json()["downloads"]["active"] == 0
 
 
+# --- knowledge-base checks ------------------------------------------------------------------
+
+
+def cpu_seconds(pid: int) -> float:
+    """A process's own CPU time (user + system, not its children's) [s], from /proc."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def largest_table(seed: int) -> dict[str, Any]:
+    """A valid knowledge base of the largest size (17 x 17 cells), its gains spread by seed."""
+    import random
+
+    from kb.store import default_document
+    from sim.expert import MAX_THRESHOLDS
+
+    d = default_document().model_dump(mode="json")
+    n, rng = MAX_THRESHOLDS, random.Random(seed)
+    d["distance_thresholds_m"] = [0.2 * (i + 1) for i in range(n)]
+    d["angle_thresholds_deg"] = [5.0 * (i + 1) for i in range(n)]
+    d["distance_boundaries"], d["angle_boundaries"] = ["below"] * n, ["below"] * n
+    cell = d["rules"][0][0]
+
+    def spread() -> dict[str, Any]:
+        return {ch: {g: v * rng.uniform(0.5, 1.5) for g, v in cell[ch].items()}
+                for ch in ("linear", "angular")}  # fmt: skip
+
+    d["rules"] = [[spread() for _ in range(n + 1)] for _ in range(n + 1)]
+    return d
+
+
+def test_the_check_of_a_largest_table_runs_apart_and_does_not_slow_the_ticks(
+    tmp_path: Path,
+) -> None:
+    """A 17 x 17 table's check is seconds of python-control (12 s on this machine the first
+    time); `expertpid serve` runs it in a worker process, so the server's own CPU hardly
+    moves while it runs (in a thread of the server it moved by the check's whole time, and
+    the ticks' median lateness went from 0.1 to 1.3 ms), and the ticks keep their deadlines
+    by their own counters."""
+    with ServedProcess(tmp_path) as srv, srv.client() as http:
+        started(http, 3)
+        time.sleep(2.0)
+        without = tick_figures(http)
+        answers: list[httpx.Response] = []
+        cpu0, t0 = cpu_seconds(srv.proc.pid), time.monotonic()
+
+        def check(seed: int) -> None:
+            r = httpx.post(f"{srv.base_url}/api/kbs/check", json=largest_table(seed), timeout=300)
+            answers.append(r)
+
+        threads = [threading.Thread(target=check, args=(1,))]
+        for t in threads:
+            t.start()
+        time.sleep(4.0)  # the worker started and the first check under way
+        still = [t.is_alive() for t in threads]
+        with_ = tick_figures(http, 5.0)
+        for t in threads:
+            t.join(300)
+        server_cpu, took = cpu_seconds(srv.proc.pid) - cpu0, time.monotonic() - t0
+        print(f"server CPU {server_cpu:.1f} s while the check took {took:.1f} s")
+        assert any(still), "the check ended before the ticks were measured"
+        assert server_cpu < 0.3 * took, (server_cpu, took)
+        not_slower(without, with_, "the check of a 17 x 17 table")
+        assert [r.status_code for r in answers] == [200]
+        # Every cell was checked: the largest table's findings name cells far from the origin.
+        cells = {tuple(c) for r in answers for f in r.json()["findings"] for c in f["cells"]}
+        assert any(i >= 10 and j >= 10 for i, j in cells), sorted(cells)[-5:]
+
+
 # --- bodies ---------------------------------------------------------------------------------
 
 

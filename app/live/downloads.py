@@ -14,10 +14,6 @@ is streamed out in pieces. The processes start with the first download and end w
 from __future__ import annotations
 
 import asyncio
-import multiprocessing
-import os
-import threading
-import time
 from collections.abc import AsyncIterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any
@@ -25,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from app.live.runlog import N_LOG, csv_pieces, mcap_pieces
-from app.memory import return_large_blocks
+from app.workers import low_priority_pool
 
 PIECE_BYTES = 256 * 1024
 """A built file goes out in pieces of this size."""
@@ -56,20 +52,6 @@ def build_file(
     raise ValueError(f"unknown kind of run-log file {kind!r}")
 
 
-def _worker_started(parent_pid: int) -> None:
-    """In each worker process: at the lowest CPU priority (the server's tick comes first on a
-    busy machine), and ended when the server's process is gone (however it ended)."""
-    os.nice(19)
-    return_large_blocks()  # each file built is a few large blocks, freed when sent
-
-    def watch() -> None:
-        while os.getppid() == parent_pid:
-            time.sleep(1.0)
-        os._exit(0)
-
-    threading.Thread(target=watch, name="expertpid-parent-watch", daemon=True).start()
-
-
 class Downloads:
     def __init__(self, processes: int = 2, open_at_once: int = 32) -> None:
         self.processes = processes
@@ -92,13 +74,7 @@ class Downloads:
 
     def _executor(self) -> ProcessPoolExecutor:
         if self._pool is None:
-            # spawn: a fork of this process (its threads, the tick's among them) is unsafe.
-            self._pool = ProcessPoolExecutor(
-                self.processes,
-                mp_context=multiprocessing.get_context("spawn"),
-                initializer=_worker_started,
-                initargs=(os.getpid(),),
-            )
+            self._pool = low_priority_pool(self.processes)
         return self._pool
 
     async def stream(

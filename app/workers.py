@@ -1,0 +1,38 @@
+"""Worker processes for work of a client's choosing that would otherwise hold the server's
+interpreter lock, which the tick needs: run-log files (app.live.downloads) and the checks of a
+knowledge base (app.api.kb_check). Spawned (a fork of a process with threads, the tick's among
+them, is unsafe), at the lowest CPU priority, ended when the server's process is gone."""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import threading
+import time
+from concurrent.futures import ProcessPoolExecutor
+
+from app.memory import return_large_blocks
+
+
+def worker_started(parent_pid: int) -> None:
+    """In each worker process: at the lowest CPU priority (the server's tick comes first on a
+    busy machine), and ended when the server's process is gone (however it ended)."""
+    os.nice(19)
+    return_large_blocks()  # what a worker builds is a few large blocks, freed when sent
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(1.0)
+        os._exit(0)
+
+    threading.Thread(target=watch, name="expertpid-parent-watch", daemon=True).start()
+
+
+def low_priority_pool(processes: int) -> ProcessPoolExecutor:
+    """`processes` spawned workers, each started by worker_started."""
+    return ProcessPoolExecutor(
+        processes,
+        mp_context=multiprocessing.get_context("spawn"),
+        initializer=worker_started,
+        initargs=(os.getpid(),),
+    )
