@@ -27,9 +27,8 @@ import math
 import warnings
 from dataclasses import dataclass, field
 from functools import lru_cache
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
-import control as ct
 import numpy as np
 from pydantic import BaseModel, ConfigDict
 
@@ -39,6 +38,19 @@ from sim.controllers import Smoothing
 from sim.engine import NoiseParams
 from sim.scenarios import RunSpec
 from sim.vehicle import VehicleParams
+
+if TYPE_CHECKING:
+    import control as ct
+
+
+def _control() -> Any:
+    """python-control, imported when a check runs: with scipy.signal and matplotlib it takes
+    3 s, which every `expertpid` command paid at its start and the server's process held for
+    checks that run in their own worker (app/api/kb_check.py)."""
+    import control
+
+    return control
+
 
 __all__ = [
     "BoundaryJump",
@@ -219,6 +231,7 @@ def _plant(s: CheckSettings) -> ct.StateSpace:
     control period: the driver's scale, the first-order wheel loop solved exactly per
     substep, the body moved by the mean of each substep's start and end speeds (sim.vehicle),
     then the latency as whole periods. State [speed, progress, delay line...]."""
+    ct = _control()
     h = s.dt_s / s.substeps
     a = math.exp(-h / s.vehicle.wheel_tau_s)
     sub = np.array([[a, 0.0, 1.0 - a], [0.5 * h * (1.0 + a), 1.0, 0.5 * h * (1.0 - a)],
@@ -241,6 +254,7 @@ def _pid(kp: float, ki: float, kd: float, s: CheckSettings) -> ct.StateSpace:
     """sim.pid's channel as a transfer function of the error: kp + ki dt z/(z-1) +
     kd alpha/dt (z-1)/(z-(1-alpha)), alpha = dt/(tau+dt); terms with a zero gain left out,
     so that no pole of a term that is absent enters the loop."""
+    ct = _control()
     dt = s.dt_s
     parts = [ct.tf([kp], [1.0], dt)]
     if ki:
@@ -256,6 +270,7 @@ def _pid(kp: float, ki: float, kd: float, s: CheckSettings) -> ct.StateSpace:
 
 def closed_loop(kp: float, ki: float, kd: float, s: CheckSettings) -> tuple[Any, Any]:
     """(open loop L = PID * plant, closed loop T = L / (1 + L)) in discrete time (dt_s)."""
+    ct = _control()
     loop = ct.series(_pid(kp, ki, kd, s), _plant(s))
     return loop, ct.feedback(loop, 1)
 
@@ -263,6 +278,7 @@ def closed_loop(kp: float, ki: float, kd: float, s: CheckSettings) -> tuple[Any,
 def step_error(kp: float, ki: float, kd: float, s: CheckSettings, steps: int) -> np.ndarray:
     """The error of the linear model, period by period, after the reference point steps by
     1 (m or rad) with the robot at rest on it: e = 1 - (T's step response)."""
+    ct = _control()
     _, t_loop = closed_loop(kp, ki, kd, s)
     resp = ct.step_response(t_loop, T=np.arange(steps) * s.dt_s)
     return 1.0 - np.asarray(resp.outputs).reshape(-1)
@@ -282,6 +298,7 @@ def _finite_or_none(v: float) -> float | None:
 
 @lru_cache(maxsize=4096)
 def _analyse(kp: float, ki: float, kd: float, channel: Channel, s: CheckSettings) -> ChannelLoop:
+    ct = _control()
     loop, t_loop = closed_loop(kp, ki, kd, s)
     zs = np.linalg.eigvals(np.asarray(t_loop.A)) if t_loop.nstates else np.array([])
     poles = sorted((_pole(z, s.dt_s) for z in zs), key=lambda p: -p.magnitude)
