@@ -6,6 +6,7 @@ Timing figures are for scripts/bench-live, not here."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -281,38 +282,32 @@ def test_the_check_of_a_largest_table_runs_apart_and_does_not_slow_the_ticks(
     tmp_path: Path,
 ) -> None:
     """A 17 x 17 table's check is seconds of python-control (12 s on this machine the first
-    time); `expertpid serve` runs it in a worker process, so the server's own CPU hardly
-    moves while it runs (in a thread of the server it moved by the check's whole time, and
-    the ticks' median lateness went from 0.1 to 1.3 ms), and the ticks keep their deadlines
-    by their own counters."""
+    time); `expertpid serve` runs it in a worker process, so while it runs the server's own
+    CPU hardly moves (in a thread of the server it took a whole core, and the ticks' median
+    lateness went from 0.1 to 1.3 ms) and the ticks keep their deadlines by their own
+    counters. The check's answer is tests/test_kb_check_api.py's; here the server is left
+    with the check still under way."""
     with ServedProcess(tmp_path) as srv, srv.client() as http:
         started(http, 3)
         time.sleep(2.0)
         without = tick_figures(http)
-        answers: list[httpx.Response] = []
+        ended = threading.Event()
+
+        def check() -> None:
+            with contextlib.suppress(httpx.HTTPError):
+                httpx.post(f"{srv.base_url}/api/kbs/check", json=largest_table(1), timeout=300)
+            ended.set()
+
+        threading.Thread(target=check, daemon=True).start()
+        time.sleep(3.0)  # the worker started, the check under way
         cpu0, t0 = cpu_seconds(srv.proc.pid), time.monotonic()
-
-        def check(seed: int) -> None:
-            r = httpx.post(f"{srv.base_url}/api/kbs/check", json=largest_table(seed), timeout=300)
-            answers.append(r)
-
-        threads = [threading.Thread(target=check, args=(1,))]
-        for t in threads:
-            t.start()
-        time.sleep(4.0)  # the worker started and the first check under way
-        still = [t.is_alive() for t in threads]
         with_ = tick_figures(http, 5.0)
-        for t in threads:
-            t.join(300)
-        server_cpu, took = cpu_seconds(srv.proc.pid) - cpu0, time.monotonic() - t0
-        print(f"server CPU {server_cpu:.1f} s while the check took {took:.1f} s")
-        assert any(still), "the check ended before the ticks were measured"
-        assert server_cpu < 0.3 * took, (server_cpu, took)
-        not_slower(without, with_, "the check of a 17 x 17 table")
-        assert [r.status_code for r in answers] == [200]
-        # Every cell was checked: the largest table's findings name cells far from the origin.
-        cells = {tuple(c) for r in answers for f in r.json()["findings"] for c in f["cells"]}
-        assert any(i >= 10 and j >= 10 for i, j in cells), sorted(cells)[-5:]
+        server_cpu, window = cpu_seconds(srv.proc.pid) - cpu0, time.monotonic() - t0
+        assert not ended.is_set(), "the check ended before the ticks were measured"
+        srv.proc.kill()  # not waiting for the check (its worker ends with the server)
+    print(f"server CPU {server_cpu:.2f} s in a window of {window:.1f} s during the check")
+    assert server_cpu < 0.3 * window, (server_cpu, window)
+    not_slower(without, with_, "the check of a 17 x 17 table")
 
 
 # --- bodies ---------------------------------------------------------------------------------
