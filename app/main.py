@@ -211,7 +211,7 @@ def create_app(settings: Settings | None = None, *, own_process: bool = False) -
 
             hub = TelemetryHub(asyncio.get_running_loop(), settings.telemetry_stall_s, on_watchers)
             manager.publisher.send = hub.publish
-            loop = TickLoop(settings.live_dt_s, manager.tick)
+            loop = TickLoop(settings.live_dt_s, manager.tick, priority=settings.tick_priority)
             # A thread waking for its tick waits for the GIL up to the switch interval (5 ms
             # by default) while another thread runs Python: keep it a small share of a period.
             sys.setswitchinterval(min(sys.getswitchinterval(), settings.live_dt_s / 20))

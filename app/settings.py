@@ -154,6 +154,11 @@ class Settings(BaseSettings):
     scene_view: bool = Field(
         True, description="serve each session's viser 3D view (off in tests unless asked)"
     )
+    tick_priority: Literal["realtime", "nice", "normal"] = Field(
+        "realtime",
+        description="the live tick's thread: realtime (SCHED_FIFO, else nice -10, where the "
+        "system allows it), nice (-10), or normal (app/live/priority.py)",
+    )
     view_process: bool = Field(
         True,
         description="draw the 3D views in a process of their own (off: in the server's "

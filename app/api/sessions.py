@@ -161,6 +161,10 @@ class LiveStats(BaseModel):
         "and dropped (replaced before they were drawn)"
     )
     downloads: dict[str, int] = Field(description="run-log downloads: active, served, refused")
+    tick_priority: str = Field(
+        description="what the tick's thread got of EXPERTPID_TICK_PRIORITY (e.g. SCHED_FIFO "
+        "10, nice -10, or normal and why)"
+    )
     gc: dict[str, list[float]] = Field(
         description="the interpreter's garbage collections since the start, per generation "
         "(0, 1, 2): collections, total_ms, max_ms (each holds every thread, the tick's too); "
@@ -744,5 +748,6 @@ async def live_stats(
                    "view_commands_dropped": m.view_commands_dropped, **m.view_counts()},
         downloads={"active": downloads.active, "served": downloads.served,
                    "refused": downloads.refused},
+        tick_priority=request.app.state.loop.priority_got,
         gc=request.app.state.gc_pauses.stats(),
     )  # fmt: skip

@@ -19,6 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from app.live.priority import Policy, name_this_thread, raise_this_thread
+
 log = logging.getLogger("expertpid.live")
 
 HISTORY_TICKS = 1 << 15
@@ -62,6 +64,7 @@ class TickLoop:
         tick: Callable[[int], object],
         clock: Callable[[], float] = time.monotonic,
         sleep: Callable[[float], None] = time.sleep,
+        priority: Policy = "normal",
     ) -> None:
         if not (math.isfinite(period_s) and period_s > 0):
             raise ValueError("the loop's period must be > 0")
@@ -69,6 +72,8 @@ class TickLoop:
         self._tick = tick
         self._clock = clock
         self._sleep = sleep
+        self.priority = priority
+        self.priority_got = "normal (not started)"  # what the thread got (raise_this_thread)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.ticks = 0
@@ -87,8 +92,14 @@ class TickLoop:
         if self._thread is not None:
             raise RuntimeError("the loop is already running")
         self._stop.clear()
-        self._thread = threading.Thread(target=self.run, name="expertpid-live", daemon=True)
+        self._thread = threading.Thread(target=self._run_raised, name="expertpid-live", daemon=True)
         self._thread.start()
+
+    def _run_raised(self) -> None:
+        name_this_thread("expertpid-live")
+        self.priority_got = raise_this_thread(self.priority)
+        log.info("the live tick's thread runs at %s", self.priority_got)
+        self.run()
 
     def stop(self, timeout_s: float = 5.0) -> None:
         self._stop.set()
