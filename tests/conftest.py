@@ -13,7 +13,11 @@ no EXPERTPID_* variable from here and run with the real defaults; the tests of t
 itself pass `allowed_hosts` explicitly. Likewise a TestClient keeps the client cookie, so
 each in-process app's test is one client making many sessions and runs: the per-client
 session and run quotas are set out of their way here (not the one tuning job, which
-tests/test_tune_api.py checks); tests/test_clients.py checks them against real servers."""
+tests/test_tune_api.py checks); tests/test_clients.py checks them against real servers.
+
+`make test` runs the suite in two passes: the tests not marked `serial` spread over
+processes (pytest-xdist; each worker has its own PostgreSQL database,
+tests/library_support.worker_database), then the `serial` ones in one process."""
 
 from __future__ import annotations
 
@@ -50,7 +54,26 @@ SLOW_MODULES = ("test_docker", "test_api_fuzz")
 runs everything."""
 
 
+SERIAL_MODULES = (
+    "test_live_websockets",
+    "test_live_isolation",
+    "test_live_telemetry",
+    "test_live_view",
+    "test_live_viewhost",
+    "test_server_limits",
+    "test_view_browser",
+    "test_watch",
+    "test_ros2_loop",
+    "test_ros2_node",
+)
+"""Modules whose tests measure time on a real server (frames per window, a tick's lateness,
+a deadline's instant, a ROS 2 period): marked `serial`, so that `make test` runs them after the
+tests it spreads over processes (pytest-xdist), alone on the machine."""
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     for item in items:
         if item.path.stem in SLOW_MODULES:
             item.add_marker(pytest.mark.slow)
+        if item.path.stem in SERIAL_MODULES:
+            item.add_marker(pytest.mark.serial)

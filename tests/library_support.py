@@ -13,11 +13,32 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from sqlalchemy import create_engine, text
+from sqlalchemy import create_engine, make_url, text
 
 from kb.store import normalize_db_url
 
-POSTGRES_URL = os.environ.get("EXPERTPID_TEST_POSTGRES_URL")
+
+def worker_database(url: str | None) -> str | None:
+    """The scratch database of this pytest-xdist worker: the named one with the worker's id
+    appended (created on first use), so that workers never empty each other's tables. Without
+    xdist, the named database itself."""
+    worker = os.environ.get("PYTEST_XDIST_WORKER")
+    if not url or not worker:
+        return url
+    given = make_url(url)
+    name = f"{given.database}_{worker}"
+    engine = create_engine(normalize_db_url(url), isolation_level="AUTOCOMMIT")
+    try:
+        with engine.connect() as conn:
+            exists = conn.execute(text("SELECT 1 FROM pg_database WHERE datname = :n"), {"n": name})
+            if exists.scalar() is None:
+                conn.execute(text(f'CREATE DATABASE "{name}"'))
+    finally:
+        engine.dispose()
+    return given.set(database=name).render_as_string(hide_password=False)
+
+
+POSTGRES_URL = worker_database(os.environ.get("EXPERTPID_TEST_POSTGRES_URL"))
 
 BACKENDS = [
     pytest.param("sqlite", id="sqlite"),
