@@ -6,6 +6,7 @@ real server, with a viser wire client for the browser."""
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import pytest
@@ -51,14 +52,22 @@ def test_the_watch_connection_cannot_start_pause_or_reset(tmp_path: Path) -> Non
 
             def fence(x: float) -> None:
                 """A camera message after the watch's others, on the same socket (the one kind
-                the watch may send): once the server has its position, it has read the rest."""
-                send_message(watch.ws, msgs.ViewerCameraMessage(
-                    wxyz=(1.0, 0.0, 0.0, 0.0), position=(x, 0.0, 9.0), fov=1.0, near=0.01,
-                    far=100.0, image_height=480, image_width=640, look_at=(0.0, 0.0, 0.0),
-                    up_direction=(0.0, 0.0, 1.0)))  # fmt: skip
-                wait_until(lambda: any(abs(c["position"][0] - x) < 1e-9
-                                       for c in view.camera_states()),
-                           "the watch's camera")  # fmt: skip
+                the watch may send): once the server has its position, it has read the rest.
+                Sent again until seen: the view's following camera may move the watch's
+                camera between its arrival and a look at it, and any copy of it comes after
+                the messages it fences."""
+                sent = [0.0]
+
+                def seen() -> bool:
+                    if time.monotonic() - sent[0] > 0.2:
+                        send_message(watch.ws, msgs.ViewerCameraMessage(
+                            wxyz=(1.0, 0.0, 0.0, 0.0), position=(x, 0.0, 9.0), fov=1.0,
+                            near=0.01, far=100.0, image_height=480, image_width=640,
+                            look_at=(0.0, 0.0, 0.0), up_direction=(0.0, 0.0, 1.0)))  # fmt: skip
+                        sent[0] = time.monotonic()
+                    return any(abs(c["position"][0] - x) < 1e-9 for c in view.camera_states())
+
+                wait_until(seen, "the watch's camera")
 
             def state() -> dict:
                 return dict(http.get(f"/api/sessions/{sid}").json())
