@@ -83,6 +83,12 @@ _REGION_COLOR = (120, 120, 140)
 _LIT_COLOR = (60, 200, 90)
 
 
+# A browser that left while its camera was being moved: viser warns that the message will
+# never be delivered, which is all there is to it (its camera is simply not moved). Once, at
+# import: warnings.catch_warnings() around each move would swap the process's filters under
+# the other views' threads.
+warnings.filterwarnings("ignore", r"Queued a \w+ on a closed connection", UserWarning)
+
 _BANNER_LOCK = threading.Lock()
 
 
@@ -473,9 +479,7 @@ class SceneView:
         self._framed[client.client_id] = ((target, distance), now)
         d = np.asarray(FOLLOW_DIRECTION, np.float64)
         position = target + d / np.linalg.norm(d) * distance
-        with client.atomic(), warnings.catch_warnings():
-            # A client that left since this frame began: its camera is simply not moved.
-            warnings.filterwarnings("ignore", "Queued a .* on a closed connection")
+        with client.atomic():
             cam.up_direction = (0.0, 0.0, 1.0)
             cam.position = tuple(position)
             cam.look_at = tuple(target)
