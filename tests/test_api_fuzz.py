@@ -41,8 +41,16 @@ app = create_app(
 # a second tuning job of one client while its first runs (429: one at a time, by design).
 # Those statuses count as an acceptable answer to schema-valid data; everything else
 # (400, 405, 413, 415, any 5xx) does not.
+#
+# Each request may take up to REQUEST_TIMEOUT_S (schemathesis's default is 10 s). The checks
+# and the run-log files run in worker processes at the lowest CPU priority (app.workers): the
+# first check imports python-control in its worker (2.9 s on an idle machine), and on a CI
+# machine whose two cores are busy with the suite's other pass, a nice-19 process gets a sliver
+# of them, by design. A CI run timed out there once; the fuzzer tests conformance, not latency.
+REQUEST_TIMEOUT_S = 300
 config = SchemathesisConfig.from_dict(
     {
+        "request-timeout": REQUEST_TIMEOUT_S,
         "checks": {
             "positive_data_acceptance": {
                 "expected-statuses": ["2xx", "404", "409", "412", "422", "428", "429"]
