@@ -55,7 +55,7 @@ config = SchemathesisConfig.from_dict(
             "positive_data_acceptance": {
                 "expected-statuses": ["2xx", "404", "409", "412", "422", "428", "429"]
             }
-        }
+        },
     }
 )
 schema = schemathesis.openapi.from_asgi("/openapi.json", app, config=config)
