@@ -1,15 +1,29 @@
 """The run log keeps the last N rows, says when it dropped older ones, and writes the CLI's
-trace CSV with the rule names in force at each row."""
+trace CSV with the rule names in force at each row. Its full chunks are written to disk by the
+log writer's thread, never by the one appending (the tick): a disk that stalls or fails costs
+memory, not an append, and no row is lost or read wrong meanwhile."""
 
 from __future__ import annotations
 
 import csv
+import errno
 import io
+import threading
 
 import numpy as np
 import pytest
 
-from app.live.runlog import CHUNK_BYTES, CHUNK_ROWS, SPARE_CHUNKS, LogMovedOn, RunLog, write_csv
+from app.live import runlog
+from app.live.runlog import (
+    CHUNK_BYTES,
+    CHUNK_ROWS,
+    SPARE_CHUNKS,
+    LogMovedOn,
+    LogWriter,
+    Ring,
+    RunLog,
+    write_csv,
+)
 from sim import layout as L
 
 
@@ -28,6 +42,7 @@ def test_the_log_keeps_the_last_rows_and_says_it_dropped_some() -> None:
     kept = log.rows()
     assert len(log) == len(kept) == 3000 and log.truncated()
     assert np.array_equal(kept[:, L.R_T], np.arange(2000, 5000) * 0.02)
+    runlog.WRITER.drain()
     assert log.in_memory_rows() <= CHUNK_ROWS  # the full chunks are on disk
     log.clear()
     assert len(log) == 0 and not log.truncated()
@@ -57,6 +72,7 @@ def test_a_long_log_keeps_one_chunk_in_memory_and_the_rest_on_disk_in_its_bound(
         kept[:, L.R_T], np.arange(20 * CHUNK_ROWS + 123 - 3000, 20 * CHUNK_ROWS + 123) * 0.02
     )
     assert np.all(kept[:, L.N_REC + 1] == 0.5) and np.all(kept[:, L.N_REC + 3] == 2.0)
+    runlog.WRITER.drain()
     assert log.in_memory_rows() == CHUNK_ROWS  # one chunk, being filled
     slots = -(-3000 // CHUNK_ROWS) + 1 + SPARE_CHUNKS
     assert 0 < log.disk_bytes() <= slots * CHUNK_BYTES  # the file is a ring, it does not grow
@@ -105,3 +121,52 @@ def test_a_download_of_a_view_written_over_is_a_503_and_gives_its_place_back() -
     assert refused.value.status == 503 and "moved on" in refused.value.problems[0]
     downloads.admit()  # its place was given back: a second download is admitted
     assert np.array_equal(np.concatenate(_log_blocks(log.view(), downloads)), log.rows())
+
+
+@pytest.fixture
+def writer(monkeypatch: pytest.MonkeyPatch) -> LogWriter:
+    own = LogWriter()
+    monkeypatch.setattr(runlog, "WRITER", own)
+    return own
+
+
+def test_a_stalled_disk_holds_the_chunks_in_memory_and_never_the_append(
+    writer: LogWriter, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    disk = threading.Event()
+    real_write = Ring.write
+    writers: set[str] = set()
+
+    def stalled(ring: Ring, k: int, chunk: np.ndarray) -> None:
+        writers.add(threading.current_thread().name)
+        disk.wait(60)
+        real_write(ring, k, chunk)
+
+    monkeypatch.setattr(Ring, "write", stalled)
+    log = RunLog(max_rows=8 * CHUNK_ROWS)
+    appended = threading.Thread(target=_appended, args=(log, 0, 5 * CHUNK_ROWS + 10))
+    appended.start()
+    appended.join(30)
+    assert not appended.is_alive()  # every append returned while the disk did not answer
+    expected = np.arange(0, 5 * CHUNK_ROWS + 10) * 0.02
+    assert np.array_equal(log.rows()[:, L.R_T], expected)  # read from memory meanwhile
+    assert writer.waiting() == 5 and log.in_memory_rows() == 6 * CHUNK_ROWS
+    disk.set()
+    writer.drain()
+    assert writers == {"expertpid-log-writer"}
+    assert log.in_memory_rows() == CHUNK_ROWS and log.disk_bytes() == 5 * CHUNK_BYTES
+    assert np.array_equal(log.rows()[:, L.R_T], expected)  # and now from the file
+
+
+def test_a_chunk_the_disk_refuses_stays_readable_in_memory(
+    writer: LogWriter, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    def full(ring: Ring, k: int, chunk: np.ndarray) -> None:
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(Ring, "write", full)
+    log = RunLog(max_rows=4 * CHUNK_ROWS)
+    _appended(log, 0, 3 * CHUNK_ROWS)
+    writer.drain()
+    assert writer.failed == 3 and log.disk_bytes() == 0
+    assert np.array_equal(log.rows()[:, L.R_T], np.arange(0, 3 * CHUNK_ROWS) * 0.02)

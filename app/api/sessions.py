@@ -36,6 +36,7 @@ from app.api.deps import (
 from app.clients import Claim, session_quota
 from app.errors import BODY_RESPONSES, COMMON_RESPONSES, ApiError, Problem, problem_response
 from app.flights import MAX_UPLOAD_INFLATED_BYTES, parse_flight
+from app.live import runlog
 from app.live.cases import LiveSettings
 from app.live.downloads import Busy, Downloads
 from app.live.runlog import LogMovedOn, LogView
@@ -161,6 +162,11 @@ class LiveStats(BaseModel):
         "and dropped (replaced before they were drawn)"
     )
     downloads: dict[str, int] = Field(description="run-log downloads: active, served, refused")
+    log_writer: dict[str, int] = Field(
+        description="the run logs' full chunks handed to the log writer's thread and not yet "
+        "on disk (waiting; held in memory meanwhile), and those the disk refused (failed, "
+        "since the start; kept in memory)"
+    )
     tick_priority: str = Field(
         description="what the tick's thread got of EXPERTPID_TICK_PRIORITY (e.g. SCHED_FIFO "
         "10, nice -10, or normal and why)"
@@ -748,6 +754,7 @@ async def live_stats(
                    "view_commands_dropped": m.view_commands_dropped, **m.view_counts()},
         downloads={"active": downloads.active, "served": downloads.served,
                    "refused": downloads.refused},
+        log_writer={"waiting": runlog.WRITER.waiting(), "failed": runlog.WRITER.failed},
         tick_priority=request.app.state.loop.priority_got,
         gc=request.app.state.gc_pauses.stats(),
     )  # fmt: skip

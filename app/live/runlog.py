@@ -9,7 +9,10 @@ The files are written in pieces (`csv_pieces`, `mcap_pieces`), to be streamed ou
 
 Only the chunk being filled is in memory. A full chunk goes to the session's log file (`Ring`:
 an anonymous temporary file, one per session that has run, its space given back when the
-session is gone) in slot `id % slots`; the slots are the chunks kept plus `SPARE_CHUNKS`, so
+session is gone) in slot `id % slots`. The tick does not write it: it hands the chunk to the
+log writer's thread (`WRITER`), and the chunk is read from memory until its bytes are in the
+file, so a disk that stalls (writeback throttling, a full disk) costs memory for a while,
+never a tick. The slots are the chunks kept plus `SPARE_CHUNKS`, so
 a view's chunks stay readable until that many more were written after them (at 50 Hz, 80 s of
 simulated time: a download copies its rows within milliseconds of taking its view). A read
 of a chunk whose slot was written again meanwhile is refused (`LogMovedOn`), never answered
@@ -21,9 +24,12 @@ from __future__ import annotations
 import csv
 import io
 import json
+import logging
 import math
 import os
+import queue
 import tempfile
+import threading
 import weakref
 from collections.abc import Iterable, Iterator, Sequence
 from typing import Any, NamedTuple
@@ -48,6 +54,8 @@ CHUNK_BYTES = CHUNK_ROWS * ROW_BYTES
 SPARE_CHUNKS = 4
 """Slots of a session's log file beyond the chunks it keeps (see the module's text)."""
 
+log = logging.getLogger("expertpid.live")
+
 
 class LogMovedOn(Exception):
     """The chunk asked for was written over since the view was taken (read a newer view)."""
@@ -56,8 +64,9 @@ class LogMovedOn(Exception):
 class Ring:
     """A session's full chunks on disk: chunk `id` in slot `id % slots` of an anonymous file.
 
-    The tick writes (`put`), readers read (`read`) from any thread; `writing` (the chunks
-    begun) is raised before a slot is written, and a read checks it after its bytes are in."""
+    The tick numbers a chunk (`begin`: `writing`, the chunks begun, is raised before its slot
+    is written), the log writer writes it (`write`), readers read (`read`) from any thread; a
+    read checks `writing` after its bytes are in."""
 
     def __init__(self, slots: int) -> None:
         self.slots = slots
@@ -66,15 +75,18 @@ class Ring:
         weakref.finalize(self, os.close, self._fd)  # when the last view of it is gone
         self.writing = 0  # chunks begun: ids 0 .. writing-1
 
-    def put(self, chunk: np.ndarray) -> int:
-        """Write a full chunk; its id."""
+    def begin(self) -> int:
+        """The next chunk's id; from now on a read of its slot's old chunk fails."""
         k = self.writing
-        self.writing = k + 1  # before the bytes: a read of the slot's old chunk now fails
+        self.writing = k + 1
+        return k
+
+    def write(self, k: int, chunk: np.ndarray) -> None:
+        """Chunk k's rows into its slot."""
         data, at = np.ascontiguousarray(chunk).data.cast("B"), (k % self.slots) * CHUNK_BYTES
         while data:
             n = os.pwrite(self._fd, data, at)
             data, at = data[n:], at + n
-        return k
 
     def read(self, k: int, r0: int, r1: int) -> np.ndarray:
         """Rows r0:r1 of chunk k (a new array), or LogMovedOn."""
@@ -91,12 +103,65 @@ class Ring:
         return os.fstat(self._fd).st_size
 
 
-class Spilled(NamedTuple):
-    """A full chunk in its session's log file."""
+class Spilled:
+    """A full chunk of its session's log file; `pending` holds its rows until the log writer
+    has written them (then None: they are read from the file)."""
 
-    ring: Ring
-    id: int
+    __slots__ = ("id", "pending", "ring")
 
+    def __init__(self, ring: Ring, k: int, rows: np.ndarray) -> None:
+        self.ring = ring
+        self.id = k
+        self.pending: np.ndarray | None = rows
+
+
+class LogWriter:
+    """One thread that writes the full chunks of every session's log to its file, in the
+    order they were handed over. A chunk that cannot be written (a full disk) stays in
+    memory, readable, and the failure is logged once."""
+
+    def __init__(self) -> None:
+        self._queue: queue.Queue[Spilled] = queue.Queue()
+        self._start = threading.Lock()
+        self._thread: threading.Thread | None = None
+        self.failed = 0
+
+    def submit(self, chunk: Spilled) -> None:
+        if self._thread is None:
+            with self._start:
+                if self._thread is None:
+                    self._thread = threading.Thread(
+                        target=self._run, name="expertpid-log-writer", daemon=True
+                    )
+                    self._thread.start()
+        self._queue.put(chunk)
+
+    def waiting(self) -> int:
+        """Chunks handed over and not yet written."""
+        return self._queue.unfinished_tasks
+
+    def drain(self) -> None:
+        """Wait until every chunk handed over so far is written (or has failed)."""
+        self._queue.join()
+
+    def _run(self) -> None:
+        while True:
+            chunk = self._queue.get()
+            try:
+                rows = chunk.pending
+                if rows is not None:
+                    chunk.ring.write(chunk.id, rows)
+                    chunk.pending = None
+            except OSError as exc:
+                self.failed += 1
+                if self.failed == 1:
+                    log.error("run log: a chunk could not be written to disk (%s); "
+                              "kept in memory", exc)  # fmt: skip
+            finally:
+                self._queue.task_done()
+
+
+WRITER = LogWriter()
 
 Chunk = np.ndarray | Spilled
 
@@ -104,6 +169,9 @@ Chunk = np.ndarray | Spilled
 def _rows(chunk: Chunk, r0: int, r1: int) -> np.ndarray:
     """Rows r0:r1 of a chunk, in memory or on disk (a copy either way)."""
     if isinstance(chunk, Spilled):
+        rows = chunk.pending  # read once: the writer may clear it meanwhile
+        if rows is not None:
+            return rows[r0:r1].copy()
         return chunk.ring.read(chunk.id, r0, r1)
     return chunk[r0:r1].copy()
 
@@ -162,14 +230,19 @@ class RunLog:
             self.dropped += CHUNK_ROWS
 
     def _spill(self) -> None:
-        """The last chunk is full: to the session's log file (views keep the array they hold)."""
+        """The last chunk is full: handed to the log writer for the session's log file (views
+        keep the array they hold; the tick starts a new one)."""
         if self._ring is None:
             self._ring = Ring(math.ceil(self.max_rows / CHUNK_ROWS) + 1 + SPARE_CHUNKS)
-        self._chunks[-1] = Spilled(self._ring, self._ring.put(self._current))
+        chunk = Spilled(self._ring, self._ring.begin(), self._current)
+        self._chunks[-1] = chunk
+        WRITER.submit(chunk)
 
     def in_memory_rows(self) -> int:
-        """Rows of chunks held in memory (the one being filled): at most CHUNK_ROWS."""
-        return sum(len(c) for c in self._chunks if isinstance(c, np.ndarray))
+        """Rows of chunks held in memory: the one being filled, and any the log writer has
+        not written yet (none once it has caught up: at most CHUNK_ROWS then)."""
+        held = [c for c in self._chunks if not isinstance(c, Spilled) or c.pending is not None]
+        return len(held) * CHUNK_ROWS
 
     def disk_bytes(self) -> int:
         return self._ring.disk_bytes() if self._ring is not None else 0
