@@ -206,6 +206,11 @@ def install_error_handlers(app: FastAPI) -> None:
 COMMON_RESPONSES: dict[int | str, dict[str, Any]] = {
     400: {"model": Problem, "description": "Malformed request (e.g. a body that is not JSON)"},
     422: {"model": Problem, "description": "A field is invalid: the problems name it and why"},
+    429: {
+        "model": Problem,
+        "description": "Beyond this client's pace of requests, or one of "
+        "its quotas or rates (Retry-After)",
+    },
     503: {"model": Problem, "description": "The database did not answer"},
 }
 NOT_FOUND: dict[int | str, dict[str, Any]] = {

@@ -15,7 +15,7 @@ from anyio import CapacityLimiter, to_thread
 from fastapi import APIRouter, FastAPI
 from pydantic import BaseModel
 
-from app.access import announce_mode
+from app.access import announce_mode, is_instructor
 from app.api import compare, exercises, health, kb_check, kbs, meta, sessions, tune, whoami
 from app.api.kb_check import CheckWorkers
 from app.clients import ClientIdentity, ClientIds, Holdings, announce_ids
@@ -37,6 +37,7 @@ from app.middleware import (
     TrustedProxies,
     default_allowed_hosts,
 )
+from app.pacing import RequestPacing
 from app.page import install_page
 from app.replicas import check_settings, make_id
 from app.schemas import KnowledgeBaseWrite
@@ -124,14 +125,29 @@ def _viewer_router(app: FastAPI, settings: Settings) -> APIRouter | None:
 def _install_guards(app: FastAPI, settings: Settings) -> None:
     """Around everything else, Starlette's error middleware included (so that every answer,
     a 500 too, carries the headers): the security headers, the trusted proxies, the Host
-    and Origin checks, the client's id (outermost first)."""
+    and Origin checks, the client's id, the client's pace (outermost first)."""
     ids = ClientIds.from_settings(settings)
     policy = policy_for(viewer=settings.scene_view)
     hosts = default_allowed_hosts(settings.host, settings.allowed_hosts)
     build = app.build_middleware_stack
 
+    def exempt(scope: Any) -> bool:  # the instructor's token, when one is configured
+        if settings.instructor_token is None:
+            return False
+        sent = next((v for k, v in scope.get("headers", []) if k == b"authorization"), b"")
+        return is_instructor(settings, bytes(sent).decode("latin-1"))
+
+    pacing = app.state.pacing = RequestPacing(
+        None, client_rate_per_s=settings.client_requests_per_s,
+        client_burst=settings.client_requests_burst,
+        address_rate_per_s=settings.address_requests_per_s,
+        address_burst=settings.address_requests_burst,
+        max_wait_s=settings.requests_max_wait_s, exempt=exempt,
+    )  # fmt: skip
+
     def build_guarded() -> Any:
-        inner: Any = ClientIdentity(build(), ids, settings.root_path)
+        pacing.app = build()
+        inner: Any = ClientIdentity(pacing, ids, settings.root_path)
         inner = OriginCheck(inner, settings.allowed_origins)
         inner = HostCheck(inner, hosts)
         inner = TrustedProxies(inner, settings.trusted_proxies)

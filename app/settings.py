@@ -216,6 +216,35 @@ class Settings(BaseSettings):
     address_max_tune_jobs: int = Field(
         4, ge=1, le=64, description="tuning jobs all clients of one address run at once"
     )
+    # Each client's share of the event loop (app/pacing.py): requests beyond it wait.
+    client_requests_per_s: float = Field(
+        50.0,
+        gt=0,
+        le=1e6,
+        description="HTTP requests one client is answered per second; more wait their turn "
+        "(the instructor's token is not paced)",
+    )
+    client_requests_burst: int = Field(
+        100, ge=1, le=1_000_000, description="HTTP requests one client may send at once unpaced"
+    )
+    address_requests_per_s: float = Field(
+        300.0,
+        gt=0,
+        le=1e6,
+        description="HTTP requests all clients of one address are answered per second (a "
+        "class behind one NAT)",
+    )
+    address_requests_burst: int = Field(
+        1000, ge=1, le=1_000_000,
+        description="HTTP requests all clients of one address may send at once unpaced",
+    )  # fmt: skip
+    requests_max_wait_s: float = Field(
+        10.0,
+        gt=0,
+        le=3600,
+        description="a request that would wait longer than this for its pace is refused with "
+        "429 and Retry-After",
+    )
     client_check_rate_per_min: float = Field(
         30.0,
         gt=0,

@@ -24,7 +24,8 @@ DERANDOMIZE = os.environ.get("EXPERTPID_FUZZ_RANDOM") != "1"
 
 _tmp = tempfile.TemporaryDirectory(prefix="expertpid-fuzz-")
 # The fuzzer is one client sending thousands of requests: the per-client and per-address
-# rates and quotas (tested in test_limits.py and test_clients.py) are set out of its way.
+# rates, quotas and paces (tested in test_limits.py, test_clients.py and test_pacing.py) are
+# set out of its way.
 app = create_app(
     Settings(
         db_url=f"sqlite:///{Path(_tmp.name) / 'fuzz.db'}",
@@ -33,6 +34,10 @@ app = create_app(
         client_check_burst=1_000_000,
         client_max_sessions=10_000,
         address_max_sessions=10_000,
+        client_requests_per_s=1e6,
+        client_requests_burst=1_000_000,
+        address_requests_per_s=1e6,
+        address_requests_burst=1_000_000,
     )
 )
 # A request the schema allows may still be refused for reasons JSON Schema cannot state: the

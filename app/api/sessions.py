@@ -162,6 +162,11 @@ class LiveStats(BaseModel):
         "and dropped (replaced before they were drawn)"
     )
     downloads: dict[str, int] = Field(description="run-log downloads: active, served, refused")
+    pacing: dict[str, int] = Field(
+        description="HTTP requests that waited for their client's pace and those refused "
+        "for it (since the start), and the clients and addresses whose pace is running now "
+        "(app/pacing.py)"
+    )
     log_writer: dict[str, int] = Field(
         description="the run logs' full chunks handed to the log writer's thread and not yet "
         "on disk (waiting; held in memory meanwhile), and those the disk refused (failed, "
@@ -755,6 +760,7 @@ async def live_stats(
         downloads={"active": downloads.active, "served": downloads.served,
                    "refused": downloads.refused},
         log_writer={"waiting": runlog.WRITER.waiting(), "failed": runlog.WRITER.failed},
+        pacing=request.app.state.pacing.stats(),
         tick_priority=request.app.state.loop.priority_got,
         gc=request.app.state.gc_pauses.stats(),
     )  # fmt: skip
