@@ -357,7 +357,7 @@ def client(view: SceneView) -> Iterator[WireClient]:
     c.close()
 
 
-def test_a_view_starts_without_printing_viser_s_banner_and_rich_still_prints_after(
+def test_a_view_starts_and_stops_without_printing_viser_s_banner_and_rich_still_prints_after(
     commands: Commands, capsys: pytest.CaptureFixture[str]
 ) -> None:
     import rich
@@ -368,8 +368,8 @@ def test_a_view_starts_without_printing_viser_s_banner_and_rich_still_prints_aft
     finally:
         v.stop()
     out = capsys.readouterr().out
-    assert str(port) not in out and "Websocket" not in out, out
-    rich.print("after the start")  # the console is quiet only while a server starts
+    assert str(port) not in out and "Websocket" not in out and "stopped" not in out, out
+    rich.print("after the start")  # the console is quiet only while a server starts or stops
     assert "after the start" in capsys.readouterr().out
 
 

@@ -94,9 +94,10 @@ _BANNER_LOCK = threading.Lock()
 
 @contextlib.contextmanager
 def _banner_quiet() -> Iterator[None]:
-    """viser 1.1.1 prints a banner of its ports on every start, verbose or not (rich.print on
-    the global console): quiet while a server starts, so that a lesson's log says what
-    happened, not 60 boxes of ports. Nothing else in this process prints through rich."""
+    """viser 1.1.1 prints a banner of its ports on every start and "Server stopped" on every
+    stop, verbose or not (rich.print on the global console): quiet while a server starts or
+    stops, so that a lesson's log says what happened, not 60 boxes of ports. Nothing else in
+    this process prints through rich."""
     console = rich.get_console()
     with _BANNER_LOCK:
         was, console.quiet = console.quiet, True
@@ -338,7 +339,8 @@ class SceneView:
         with self._lock:
             server, self._server = self._server, None
             if server is not None:
-                server.stop()
+                with _banner_quiet():
+                    server.stop()
 
     @property
     def running(self) -> bool:
