@@ -8,7 +8,9 @@ manager gives its own: `realtime` asks for SCHED_FIFO at a low real-time priorit
 sleeps most of each period, and Linux keeps 5 % of every second for other work whatever a
 real-time thread does), else a nice of -10, else leaves it; `nice` asks only for the nice;
 `normal` asks for nothing. Either needs the right to raise a priority (root, or
-CAP_SYS_NICE: `docker run --cap-add SYS_NICE`); without it the tick runs as before and the
+CAP_SYS_NICE; in Docker only the container's root gets it: `--user 0 --cap-add SYS_NICE`
+gave nice -10, SCHED_FIFO also needs a real-time budget for the container's cgroup, and the
+image's own user got neither: docs/teaching.md); without it the tick runs as before and the
 server says so once at its start. Only the tick's thread changes: the event loop, the
 publisher and the workers keep their own priority."""
 
