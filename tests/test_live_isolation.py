@@ -285,26 +285,34 @@ def test_the_check_of_a_largest_table_runs_apart_and_does_not_slow_the_ticks(
     time); `expertpid serve` runs it in a worker process, so while it runs the server's own
     CPU hardly moves (in a thread of the server it took a whole core, and the ticks' median
     lateness went from 0.1 to 1.3 ms) and the ticks keep their deadlines by their own
-    counters. The check's answer is tests/test_kb_check_api.py's; here the server is left
-    with the check still under way."""
+    counters. The check's answer is tests/test_kb_check_api.py's; here one check follows
+    another (tables of other gains) for the whole window, however fast the machine makes
+    them (on a quiet one a check ended within the window once), and the server is left with
+    the last still under way."""
     with ServedProcess(tmp_path) as srv, srv.client() as http:
         started(http, 3)
         time.sleep(2.0)
         without = tick_figures(http)
-        ended = threading.Event()
+        stop, answers = threading.Event(), []
 
-        def check() -> None:
-            with contextlib.suppress(httpx.HTTPError):
-                httpx.post(f"{srv.base_url}/api/kbs/check", json=largest_table(1), timeout=300)
-            ended.set()
+        def checks() -> None:
+            seed = 1
+            while not stop.is_set():
+                with contextlib.suppress(httpx.HTTPError):
+                    r = httpx.post(f"{srv.base_url}/api/kbs/check", json=largest_table(seed),
+                                   timeout=300)  # fmt: skip
+                    answers.append(r.status_code)
+                seed += 1
 
-        threading.Thread(target=check, daemon=True).start()
-        time.sleep(3.0)  # the worker started, the check under way
+        checking = threading.Thread(target=checks, daemon=True)
+        checking.start()
+        time.sleep(3.0)  # the worker started, the first check under way
         cpu0, t0 = cpu_seconds(srv.proc.pid), time.monotonic()
         with_ = tick_figures(http, 5.0)
         server_cpu, window = cpu_seconds(srv.proc.pid) - cpu0, time.monotonic() - t0
-        assert not ended.is_set(), "the check ended before the ticks were measured"
-        srv.proc.kill()  # not waiting for the check (its worker ends with the server)
+        assert checking.is_alive() and set(answers) <= {200}, answers  # checks all along
+        stop.set()
+        srv.proc.kill()  # not waiting for the last check (its worker ends with the server)
     print(f"server CPU {server_cpu:.2f} s in a window of {window:.1f} s during the check")
     assert server_cpu < 0.3 * window, (server_cpu, window)
     not_slower(without, with_, "the check of a 17 x 17 table")
