@@ -11,6 +11,7 @@ import threading
 import time
 from concurrent.futures import ProcessPoolExecutor
 
+from app.live.priority import name_this_thread
 from app.memory import return_large_blocks
 
 
@@ -18,6 +19,7 @@ def worker_started(parent_pid: int) -> None:
     """In each worker process: at the lowest CPU priority (the server's tick comes first on a
     busy machine), and ended when the server's process is gone (however it ended)."""
     os.nice(19)
+    name_this_thread("expertpid-work")  # the process's name too (ps, top)
     return_large_blocks()  # what a worker builds is a few large blocks, freed when sent
 
     def watch() -> None:

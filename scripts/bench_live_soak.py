@@ -75,6 +75,20 @@ def children_figures(pid: int) -> tuple[float, float]:
     return rss, cpu
 
 
+def children_by_name(pid: int) -> dict[str, float]:
+    """RSS [MB] of the server's children by process name (expertpid-views: the 3D views'
+    host; expertpid-work: a run-log builder or a check's worker; python: multiprocessing's
+    resource tracker)."""
+    out: dict[str, float] = {}
+    for c in children(pid):
+        try:
+            name = Path(f"/proc/{c}/comm").read_text().strip()
+            out[name] = out.get(name, 0.0) + rss_mb(c)
+        except OSError:
+            continue
+    return {k: round(v, 1) for k, v in sorted(out.items())}
+
+
 def log_mb(server: Any) -> float:
     """What the victims' run logs hold in memory [MB]: the chunk each is filling (the full
     ones are in its log file on disk, app.live.runlog)."""
@@ -390,6 +404,7 @@ def soak(server: Any, minutes: float, attack: bool) -> dict[str, Any]:
         proc.start()
     rss0, log0, cpu0 = rss_mb(server.proc.pid), log_mb(server), None
     kids0: tuple[float, float] | None = None
+    named0: dict[str, float] = {}
     from bench_live import _cpu_s
 
     def cpu_at_start() -> None:
@@ -397,6 +412,7 @@ def soak(server: Any, minutes: float, attack: bool) -> dict[str, Any]:
         time.sleep(max(0.0, start - time.time()))
         cpu0 = _cpu_s(server.proc.pid)
         kids0 = children_figures(server.proc.pid)
+        named0.update(children_by_name(server.proc.pid))
 
     import threading
 
@@ -406,6 +422,7 @@ def soak(server: Any, minutes: float, attack: bool) -> dict[str, Any]:
     at_start.join()
     assert cpu0 is not None and kids0 is not None
     kids = children_figures(server.proc.pid)
+    named = children_by_name(server.proc.pid)
     cpu = (_cpu_s(server.proc.pid) - cpu0) / (time.time() - start)
     kids_cpu = max(0.0, kids[1] - kids0[1]) / (time.time() - start)
     stats = server.http.get("/api/live/stats", params={"window_s": minutes * 60.0}).json()
@@ -422,6 +439,7 @@ def soak(server: Any, minutes: float, attack: bool) -> dict[str, Any]:
             "rss_mb_start": rss0, "rss_mb_end": rss_mb(server.proc.pid), "cpu_cores": cpu,
             "log_mb_start": log0, "log_mb_end": log_mb(server),
             "children_rss_mb_start": kids0[0], "children_rss_mb_end": kids[0],
+            "children_rss_mb_by_name_start": named0, "children_rss_mb_by_name_end": named,
             "children_cpu_cores": kids_cpu,
             "publisher": stats["publisher"], "downloads": stats["downloads"], "gc": stats["gc"],
             "load_average_1min": os.getloadavg()[0],
@@ -489,7 +507,8 @@ def print_soak(r: dict[str, Any]) -> None:
     print(
         f"  child processes (3D views' host, run-log builders): RSS "
         f"{r['children_rss_mb_start']:.0f} -> {r['children_rss_mb_end']:.0f} MB, CPU "
-        f"{r['children_cpu_cores']:.2f} cores"
+        f"{r['children_cpu_cores']:.2f} cores; by process, MB: "
+        f"{r['children_rss_mb_by_name_start']} -> {r['children_rss_mb_by_name_end']}"
     )
     print(f"  publisher {r['publisher']}; downloads {r['downloads']}")
     g = r["gc"]

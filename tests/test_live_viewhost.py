@@ -38,6 +38,8 @@ def test_a_view_in_the_host_process_shows_the_sessions_poses_and_passes_a_drag_b
         assert http.get(f"/viser/{sid}/").status_code == 200
         host = srv.app.state.view_host
         assert host.pid is not None and host.pid != os.getpid()
+        wait_until(lambda: Path(f"/proc/{host.pid}/comm").read_text() == "expertpid-views\n",
+                   "the host to name itself (ps and top show it)")  # fmt: skip
         browser = WireClient(f"{srv.ws_url}/viser/{sid}")
         try:
             wait_until(lambda: len(ugv_positions(browser)) >= 20, "poses to reach the view")

@@ -35,6 +35,7 @@ from types import SimpleNamespace
 from typing import Any, cast
 
 from app.live.gcwatch import freeze_startup_heap
+from app.live.priority import name_this_thread
 from app.memory import return_large_blocks
 
 log = logging.getLogger("expertpid.live")
@@ -361,6 +362,7 @@ def host_main(conn: Any, parent_pid: int, factory: Any, period_s: float) -> None
 
     with contextlib.suppress(OSError):
         os.nice(HOST_NICE)
+    name_this_thread("expertpid-views")  # the process's name too (ps, top)
     return_large_blocks()
     freeze_startup_heap()  # viser and numpy's objects are not walked by every full collection
     logging.basicConfig(level=logging.WARNING)
