@@ -142,7 +142,10 @@ def _install_guards(app: FastAPI, settings: Settings) -> None:
         client_burst=settings.client_requests_burst,
         address_rate_per_s=settings.address_requests_per_s,
         address_burst=settings.address_requests_burst,
-        max_wait_s=settings.requests_max_wait_s, exempt=exempt,
+        # A paced request waits before its body is read, and the body's deadline runs from
+        # its headers: a wait near it would end in 408, so it is refused (429) before that.
+        max_wait_s=min(settings.requests_max_wait_s, settings.body_timeout_s / 2),
+        exempt=exempt,
     )  # fmt: skip
 
     def build_guarded() -> Any:

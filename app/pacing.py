@@ -32,7 +32,8 @@ Scope = MutableMapping[str, Any]
 
 
 class Pace:
-    """GCRA over keys: `reserve(key, now)` gives the seconds to wait (0: go now)."""
+    """GCRA over keys: `wait(key, now)` gives the seconds a request would wait (0: go now),
+    `commit(key, now)` lets it through (after that wait)."""
 
     def __init__(self, rate_per_s: float, burst: int, max_keys: int = MAX_KEYS) -> None:
         self.interval = 1.0 / rate_per_s
@@ -95,10 +96,12 @@ class RequestPacing:
         client: Client = client_of(scope)
         address = f"address:{client_address(scope)}"
         now = self.clock()
-        wait = max(self.clients.wait(client.key, now), self.addresses.wait(address, now))
+        own, shared = self.clients.wait(client.key, now), self.addresses.wait(address, now)
+        wait = max(own, shared)
         if wait > self.max_wait_s:
             self.refused += 1
-            await _too_many(send, wait - self.max_wait_s)
+            setting = "CLIENT" if own >= shared else "ADDRESS"
+            await _too_many(send, wait - self.max_wait_s, f"EXPERTPID_{setting}_REQUESTS_PER_S")
             return
         self.clients.commit(client.key, now)
         self.addresses.commit(address, now)
@@ -114,9 +117,10 @@ class RequestPacing:
                 "addresses": self.addresses.running(now)}  # fmt: skip
 
 
-async def _too_many(send: Any, retry_after_s: float) -> None:
-    problem = ("(request): this client sends requests faster than its share of the server "
-               "(EXPERTPID_CLIENT_REQUESTS_PER_S); slow down")  # fmt: skip
+async def _too_many(send: Any, retry_after_s: float, setting: str) -> None:
+    whose = "this client" if "CLIENT" in setting else "this address's clients"
+    problem = (f"(request): {whose} send requests faster than the share of the server "
+               f"{setting} gives; slow down")  # fmt: skip
     body = json.dumps({"detail": problem, "problems": [problem]}).encode()
     await send({
         "type": "http.response.start", "status": 429,

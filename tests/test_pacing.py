@@ -124,6 +124,8 @@ def test_the_clients_of_one_address_share_a_looser_pace_and_the_instructor_is_no
     # 12 clients, each within its own pace, share the address's: 8 at once, 1 after 2 s.
     got = asyncio.run(at_once(class_server.base_url, jars))
     assert sorted(s for s, *_ in got) == [200] * 9 + [429] * 3
+    refusals = [detail for s, _, detail, _ in got if s == 429]
+    assert all("EXPERTPID_ADDRESS_REQUESTS_PER_S" in d for d in refusals), refusals
     # The instructor, from the same address, now beyond its pace: every request answered.
     instructor = asyncio.run(at_once(class_server.base_url, jars, INSTRUCTOR))
     assert [s for s, *_ in instructor] == [200] * 12
