@@ -23,7 +23,7 @@ from app.csp import policy_for
 from app.errors import StrictJSONResponse, install_error_handlers
 from app.exercises import ResultsBook, load_exercises
 from app.live.downloads import Downloads
-from app.live.gcwatch import GcPauses, freeze_startup_heap
+from app.live.gcwatch import GcPauses, freeze_startup_heap, thaw_startup_heap
 from app.live.loop import TickLoop
 from app.live.sessions import SessionManager, UnknownSession
 from app.live.telemetry import TelemetryHub
@@ -250,6 +250,8 @@ def create_app(settings: Settings | None = None, *, own_process: bool = False) -
             finally:
                 loop.stop()
                 gc_pauses.remove()
+                if own_process:  # a process that goes on after serve() has its collector back
+                    thaw_startup_heap()
                 manager.close_all()
                 app.state.downloads.close()
                 app.state.check_workers.close()

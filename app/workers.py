@@ -38,3 +38,14 @@ def low_priority_pool(processes: int) -> ProcessPoolExecutor:
         initializer=worker_started,
         initargs=(os.getpid(),),
     )
+
+
+def end_pool(pool: ProcessPoolExecutor) -> None:
+    """Stop a pool at the server's end: work not started is cancelled and work under way is
+    ended with its processes (nobody is left to answer; a check at nice 19 on a busy machine
+    could otherwise hold the interpreter's exit for minutes)."""
+    processes = list((pool._processes or {}).values())  # the executor names no public handle
+    pool.shutdown(wait=False, cancel_futures=True)
+    for proc in processes:
+        if proc.is_alive():
+            proc.terminate()

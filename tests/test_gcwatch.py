@@ -54,3 +54,18 @@ def test_garbage_made_after_the_freeze_is_still_collected() -> None:
     )
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["True", "True"]
+
+
+def test_serve_gives_the_frozen_heap_back_when_it_ends(tmp_path: Path) -> None:
+    """serve() called in a process that goes on (a test, another program) leaves its collector
+    as it found it: here the port is taken, so the app starts (and freezes) and then ends."""
+    script = (
+        "import gc, socket, sys\n"
+        "from app.server import serve\n"
+        "taken = socket.socket(); taken.bind(('127.0.0.1', 0)); taken.listen()\n"
+        f"code = serve(port=taken.getsockname()[1], db_url='sqlite:///{tmp_path / 'kb.db'}')\n"
+        "print(code, gc.get_freeze_count())\n"
+    )
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                         check=True, timeout=120)  # fmt: skip
+    assert out.stdout.split() == ["2", "0"], out.stderr

@@ -334,9 +334,14 @@ def test_the_cap_answers_429_with_retry_after(tmp_path: Path) -> None:
 
 
 def test_nothing_sent_above_stopped_the_loop(server: LiveServer, http: httpx.Client) -> None:
+    import time
+
     loop = server.app.state.loop
-    stats = http.get("/api/live/stats").json()
-    assert loop.running and stats["errors"] == 0 and stats["ticks"] > 100
+    deadline = time.monotonic() + 60.0  # run alone (or first, with worksteal) the server is new
+    while (stats := http.get("/api/live/stats").json())["ticks"] <= 100:
+        assert time.monotonic() < deadline, stats["ticks"]
+        time.sleep(0.2)
+    assert loop.running and stats["errors"] == 0
     # The collections it counted are some of those the interpreter counts since it started.
     import gc
 

@@ -21,7 +21,7 @@ from app.api.deps import Store, document_body
 from app.api.kbs import KbId
 from app.errors import BODY_RESPONSES, COMMON_RESPONSES, NOT_FOUND, ApiError, Problem
 from app.options import RunOptions
-from app.workers import low_priority_pool
+from app.workers import end_pool, low_priority_pool
 from kb.check import DEFAULT_JUMP_FRACTION, CheckReport, CheckSettings, check_document
 from kb.document import KnowledgeBaseDocument
 from kb.problems import problems
@@ -100,7 +100,7 @@ class CheckWorkers:
     def close(self) -> None:
         pool, self._pool = self._pool, None
         if pool is not None:
-            pool.shutdown(wait=False, cancel_futures=True)
+            end_pool(pool)
 
 
 BUSY: dict[int | str, dict[str, Any]] = {

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from app.live.runlog import N_LOG, csv_pieces, mcap_pieces
-from app.workers import low_priority_pool
+from app.workers import end_pool, low_priority_pool
 
 PIECE_BYTES = 256 * 1024
 """A built file goes out in pieces of this size."""
@@ -103,10 +103,10 @@ class Downloads:
                 future.cancel()  # a client gone before its turn: the file is not built
 
     def close(self) -> None:
-        """Stop the worker processes (downloads still waiting are cancelled)."""
+        """Stop the worker processes (downloads waiting are cancelled, those under way ended)."""
         pool, self._pool = self._pool, None
         if pool is not None:
-            pool.shutdown(wait=False, cancel_futures=True)
+            end_pool(pool)
 
     def stats(self) -> dict[str, Any]:
         return {"active": self.active, "served": self.served, "refused": self.refused}

@@ -25,6 +25,12 @@ def freeze_startup_heap() -> int:
     return gc.get_freeze_count()
 
 
+def thaw_startup_heap() -> None:
+    """Give the frozen objects back to the collector (gc.unfreeze): at the app's end, for a
+    process that goes on after it (serve() called from a test or another program)."""
+    gc.unfreeze()
+
+
 class GcPauses:
     """Counts collections and their durations per generation while installed."""
 
