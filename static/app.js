@@ -19,6 +19,7 @@ const STORE_KEY = "expertpid.session";
 const CSV_KEY = "expertpid.csv";
 const GUIDE_KEY = "expertpid.guide";
 const GUIDE_STEPS = ["start", "apply", "compare"];
+const TYPED = ["speed", "distance-band", "angle-band", "window", "gain-filter-tau", "rate-limit-linear", "rate-limit-angular"];
 
 /** The first steps' strip: Start; then change a gain and Apply; then Compare. Each step is
  * ticked when done; the strip goes once all are, or on "Got it", and stays gone (localStorage). */
@@ -63,6 +64,13 @@ class Lab {
     this.plots = new Plots(this);
     this.compare = new Compare(this);
     this.charts = this.plots.charts;
+    // The bar's number fields being typed in (input seen, not yet changed): a session read or
+    // event that arrives meanwhile leaves what is typed, which the change then sends.
+    this.typing = new Set();
+    for (const id of TYPED) {
+      $(id).addEventListener("input", () => this.typing.add(id));
+      for (const end of ["change", "blur"]) $(id).addEventListener(end, () => this.typing.delete(id));
+    }
     this.bindBar();
   }
 
@@ -117,10 +125,17 @@ class Lab {
     this.connect();
   }
 
-  /** Reflect a session read (GET/PATCH/action answers) in the bar. */
+  /** Reflect a session read (GET/PATCH/action answers, "settings" events) in the bar. One
+   * older than the settings shown (its settings_version lower: an event late on the websocket)
+   * keeps them; a field being typed in keeps what is typed. */
   sessionChanged(s) {
+    const shown = this.session;
+    if (shown?.id === s.id && s.settings_version < shown.settings_version) {
+      s = { ...s, settings: shown.settings, settings_version: shown.settings_version };
+    }
     this.session = s;
     const st = s.settings;
+    const show = (id, value) => { if (!this.typing.has(id)) $(id).value = value; };
     const scen = $("scenario");
     if (String(st.scenario).endsWith(".csv") || this.csv?.session === s.id && st.scenario === this.csv.name) {
       scen.querySelector('option[value="csv"]').disabled = false;
@@ -130,13 +145,13 @@ class Lab {
     }
     $("controller").value = st.controller;
     $("smoothing").value = st.smoothing;
-    $("speed").value = st.real_time_factor;
-    $("distance-band").value = st.distance_band_m;
-    $("angle-band").value = st.angle_band_deg;
-    $("window").value = st.window_s;
-    $("gain-filter-tau").value = st.gain_filter_tau_s;
-    $("rate-limit-linear").value = st.rate_limit_linear;
-    $("rate-limit-angular").value = st.rate_limit_angular;
+    show("speed", st.real_time_factor);
+    show("distance-band", st.distance_band_m);
+    show("angle-band", st.angle_band_deg);
+    show("window", st.window_s);
+    show("gain-filter-tau", st.gain_filter_tau_s);
+    show("rate-limit-linear", st.rate_limit_linear);
+    show("rate-limit-angular", st.rate_limit_angular);
     $("session-info").textContent = `session ${s.id}: ${s.state}, t = ${s.t.toFixed(2)} s`;
   }
 
@@ -239,7 +254,9 @@ class Lab {
     if (e.kind === "rule_switch") this.plots.addSwitch(e.t, e.to.name);
     else if (e.kind === "reset") this.plots.clear();
     else if (e.kind === "error") this.message(`Session stopped: ${e.message}`, true);
-    else if (e.kind === "settings" && this.session) this.sessionChanged({ ...this.session, settings: e.settings });
+    else if (e.kind === "settings" && this.session) {
+      this.sessionChanged({ ...this.session, settings: e.settings, settings_version: e.settings_version });
+    }
   }
 }
 

@@ -324,6 +324,27 @@ def test_an_unknown_session_is_404(server: LiveServer, http: httpx.Client) -> No
     assert refused.value.response.status_code == 404
 
 
+def test_a_settings_event_shows_the_version_the_answer_to_its_change_shows(
+    server: LiveServer, http: httpx.Client
+) -> None:
+    """Each change of settings counts one, and its "settings" event carries the settings and
+    the count its PATCH answered with: a client can drop an event older than an answer (a
+    speed alone is applied without a rebuild; the others rebuild the case)."""
+    s = create(http)
+    sid = s["id"]
+    with watch(server, sid) as ws:
+        bodies = [{"real_time_factor": 2.0}, {"rate_limit_linear": 0.3}, {"controller": "pid"}]
+        answers = [http.patch(f"/api/sessions/{sid}", json=b).json() for b in bodies]
+        events = []
+        while len(events) < len(bodies):
+            ev, _ = until(ws, lambda m: m["type"] == "event" and m["kind"] == "settings")
+            events.append(ev)
+    assert [a["settings_version"] for a in answers] == [s["settings_version"] + i
+                                                        for i in (1, 2, 3)]  # fmt: skip
+    got = [(e["settings_version"], e["settings"]) for e in events]
+    assert got == [(a["settings_version"], a["settings"]) for a in answers]
+
+
 def test_the_cap_answers_429_with_retry_after(tmp_path: Path) -> None:
     with LiveServer(tmp_path, max_sessions=2, session_idle_s=30) as srv, srv.client() as c:
         create(c)

@@ -84,6 +84,41 @@ def test_a_switching_mode_and_its_numbers_reach_the_session(lab: tuple[Any, Any,
 
 @pytest.mark.slow
 @pytest.mark.skipif(not CHROMIUM.exists(), reason="needs Debian's chromium at /usr/bin/chromium")
+def test_a_late_event_and_a_field_being_typed_keep_the_newer_settings(
+    lab: tuple[Any, Any, str],
+) -> None:
+    """The websocket's "settings" events can arrive after the answer to a later change (a busy
+    server): one older than what the page shows is dropped, and no event overwrites a field
+    being typed in (fill, then change: what a CI run saw fail, an event landing between)."""
+    page, log, base = lab
+    sid = page.evaluate("window.__lab.session.id")
+    page.evaluate(
+        """() => { const lab = window.__lab, own = lab.onEvent.bind(lab); lab.seen = [];
+        lab.onEvent = (e) => { if (e.kind === "settings") lab.seen.push(e); own(e); }; }"""
+    )
+    for value in ("1.5", "2.5"):
+        page.fill("#window", value)
+        page.dispatch_event("#window", "change")
+        page.wait_for_function(f"() => window.__lab.seen.some(e => e.settings.window_s == {value})")
+    page.wait_for_function("() => window.__lab.session.settings.window_s === 2.5")
+    # The first change's event (as the server sent it) delivered again, late.
+    first = "window.__lab.seen.find(e => e.settings.window_s === 1.5)"
+    page.evaluate(f"() => window.__lab.onEvent({first})")
+    assert page.evaluate("window.__lab.session.settings.window_s") == 2.5
+    assert page.input_value("#window") == "2.5"
+    # Typed, not yet changed: the newest event, delivered again, leaves what is typed.
+    page.fill("#gain-filter-tau", "0.9")
+    page.evaluate("() => window.__lab.onEvent(window.__lab.seen.at(-1))")
+    assert page.input_value("#gain-filter-tau") == "0.9"
+    page.dispatch_event("#gain-filter-tau", "change")
+    page.wait_for_function("() => window.__lab.session.settings.gain_filter_tau_s === 0.9")
+    settings = httpx.get(f"{base}/api/sessions/{sid}").json()["settings"]
+    assert (settings["window_s"], settings["gain_filter_tau_s"]) == (2.5, 0.9)
+    assert log.errors == []
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not CHROMIUM.exists(), reason="needs Debian's chromium at /usr/bin/chromium")
 def test_compare_with_every_smoothing_shows_one_row_per_mode(lab: tuple[Any, Any, str]) -> None:
     page, log, base = lab
     page.check("#compare-smoothings")

@@ -113,6 +113,10 @@ class SessionRead(BaseModel):
     error: str | None
     t: float = Field(description="the session's simulation time [s]")
     settings: dict[str, Any] = Field(description="every setting in force (SessionCreate)")
+    settings_version: int = Field(
+        description='counts the changes of settings; a telemetry "settings" event carries '
+        "the one it shows, so a client can tell an event older than an answer it has"
+    )
     kb: dict[str, Any] = Field(description="kb_id and version, or the sha256 of a draft")
     uav_held: list[float] | None = Field(description="where the UAV is held by hand [m]")
     metrics: dict[str, Any] = Field(description="running metrics since the last reset")
@@ -245,13 +249,14 @@ def _info(m: SessionManager, session_id: str) -> SessionInfo:
 
 def _read(m: SessionManager, session_id: str) -> SessionRead:
     rec, v = _info(m, session_id)
-    s = rec.settings
+    s, settings_version = m.registry.settings_of(rec)
     return SessionRead(
         id=v.id,
         state=v.state,
         error=v.error,
         t=v.t,
         settings=s.to_dict(),
+        settings_version=settings_version,
         kb=s.kb.provenance(),
         uav_held=list(s.held) if s.held is not None else None,
         metrics=m.metrics([v])[0],

@@ -183,7 +183,7 @@ class Registry:
                 rec = self.get(sid)
                 base, version = rec.settings, rec.version
             new = make(base)
-            command = self._command_for(sid, base, new)
+            command = self._command_for(sid, base, new, version + 1)
             with self._lock:
                 if rec.gone:
                     raise UnknownSession(sid)
@@ -197,13 +197,18 @@ class Registry:
             return command.future if command is not None and command.future else _done()
         raise BadSetting(["(request): the session's settings changed meanwhile; try again"], 409)
 
-    def _command_for(self, sid: str, base: LiveSettings, new: LiveSettings) -> Command | None:
+    def _command_for(
+        self, sid: str, base: LiveSettings, new: LiveSettings, version: int
+    ) -> Command | None:
+        """version: the settings' version once committed; the "settings" event carries it, as
+        GET does, so that a client can tell an event older than an answer it has."""
         future: Future[Any] = Future()
         settings_changed = (new.options != base.options or
                             new.real_time_factor != base.real_time_factor)  # fmt: skip
         events: list[tuple[str, dict[str, Any]]] = []
+        details = {"settings": new.to_dict(), "settings_version": version}
         if settings_changed:
-            events.append(("settings", {"settings": new.to_dict()}))
+            events.append(("settings", details))
         if new.kb is not base.kb:
             events.append(("kb", {"kb": new.kb.provenance()}))
         rebuild = (new.options != base.options or new.kb is not base.kb or
@@ -212,9 +217,14 @@ class Registry:
             case = build_live_case(new, self.dt_s)
             return Swap(sid, case, tuple(events), new.real_time_factor, future=future)
         if new.real_time_factor != base.real_time_factor or events:
-            event = new.to_dict() if settings_changed else None
+            event = details if settings_changed else None
             return Speed(sid, new.real_time_factor, event, future=future)
         return None
+
+    def settings_of(self, rec: SessionRecord) -> tuple[LiveSettings, int]:
+        """A session's settings and their version, read together."""
+        with self._lock:
+            return rec.settings, rec.version
 
     def hold(self, sid: str, x_m: float, y_m: float) -> Future[Any]:
         """The UAV held by hand at (x, y) [m] from the next step on (again to move it)."""

@@ -248,7 +248,7 @@ class World:
         elif isinstance(cmd, Speed):
             s.real_time_factor = cmd.real_time_factor
             if cmd.event is not None:
-                self._event(s, events, "settings", settings=cmd.event)
+                self._event(s, events, "settings", **cmd.event)
         elif isinstance(cmd, Hold):
             self.pool.set_target_position(s.index, cmd.x_m, cmd.y_m)
             case = self.pool.cases[s.index]
