@@ -86,9 +86,10 @@ def test_the_token_opens_the_instructors_panel(lab: tuple[Any, Any, str]) -> Non
     assert page.evaluate(post) == 401
     page.fill("#instructor-token", TOKEN)
     page.click("#instructor-use")
+    # Kept once the server has accepted it (the button asks first: a request, then the tab).
+    page.wait_for_function("() => !document.getElementById('instructor').hidden")
     assert page.evaluate("sessionStorage.getItem('expertpid.instructorToken')") == TOKEN
     assert page.evaluate("localStorage.getItem('expertpid.instructorToken')") is None
-    page.wait_for_function("() => !document.getElementById('instructor').hidden")
     sid = page.evaluate("window.__lab.session.id")
     page.wait_for_selector(f'#sessions-table tr[data-session="{sid}"]')
     row = page.inner_text(f'#sessions-table tr[data-session="{sid}"]')
