@@ -90,6 +90,9 @@ def test_a_view_reads_its_rows_as_the_log_runs_on_and_is_refused_once_written_ov
     assert np.array_equal(view.rows(), before)
     # ... and then they are written over: refused, never answered with other rows.
     _appended(log, (SPARE_CHUNKS + 2) * CHUNK_ROWS + 10, 4 * CHUNK_ROWS)
+    # (A chunk the log writer has not yet written is read from memory, its own rows: on a busy
+    # machine the writer may lag, so it is waited for here.)
+    runlog.WRITER.drain()
     with pytest.raises(LogMovedOn):
         view.rows()
     assert log.view().rows()[-1, L.R_T] == ((SPARE_CHUNKS + 6) * CHUNK_ROWS + 9) * 0.02

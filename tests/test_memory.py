@@ -10,8 +10,10 @@ import sys
 import pytest
 
 # A 10 MB block freed (glibc's threshold then rises to 10 MB), 50 blocks of 1 MB built and
-# freed with a small block made after them (so the heap's top cannot be trimmed): the RSS
-# before and after. One thread, so that what malloc does is the same on every run.
+# every other one freed, so that no freed block borders the heap's top and none can be trimmed
+# whatever holes the heap had before (a small block made after them, as this test once did,
+# may land in such a hole and let the top be trimmed): the RSS before and after, less the 25 MB
+# still live. One thread, so that what malloc does is the same on every run.
 _BURST = """
 import gc, json, sys
 from app.memory import return_large_blocks
@@ -24,10 +26,10 @@ before = rss_mb()
 big = bytearray(10 << 20)
 del big
 blocks = [bytearray(1 << 20) for _ in range(50)]
-after_them = bytearray(200_000)
+live = blocks[1::2]
 del blocks
 gc.collect()
-print(json.dumps({"held": held, "grown_mb": rss_mb() - before}))
+print(json.dumps({"held": held, "grown_mb": rss_mb() - before - len(live)}))
 """
 
 
@@ -44,9 +46,9 @@ def _burst(mode: str) -> dict[str, float]:
 def test_a_burst_of_large_blocks_leaves_no_rss_behind_once_the_threshold_is_held() -> None:
     held = _burst("held")
     assert held["held"] is True
-    # 50 MB were live at the peak; with the threshold held, each block had its own mapping.
+    # 25 MB were freed; with the threshold held, each block had its own mapping, gone with it.
     assert held["grown_mb"] < 5.0, held
-    # The same with glibc's default keeps them (measured here: 50.1 MB): the figure the held
+    # The same with glibc's default keeps them (measured here: 25.0 MB): the figure the held
     # threshold is measured against, in the same run.
     default = _burst("default")
-    assert default["grown_mb"] > held["grown_mb"] + 40.0, (default, held)
+    assert default["grown_mb"] > held["grown_mb"] + 20.0, (default, held)
