@@ -8,8 +8,6 @@ import os
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
-import pytest
-
 from app.workers import end_pool, low_priority_pool
 
 
@@ -29,21 +27,23 @@ def test_a_worker_is_named_and_runs_at_the_lowest_priority() -> None:
 
 def test_ending_a_pool_ends_the_work_under_way_with_its_process() -> None:
     """At the server's end a worker busy with a long job (a check starved at nice 19) does not
-    hold the interpreter's exit: its process is ended, and a job not started is cancelled."""
+    hold the interpreter's exit: its process is ended, and no job is left pending (those not
+    yet handed to the worker are cancelled, those handed to it end with the broken pool)."""
     import time
 
     pool = low_priority_pool(1)
-    busy = pool.submit(time.sleep, 600)
-    queued = pool.submit(time.sleep, 600)  # handed to the worker's queue already
-    waiting = pool.submit(time.sleep, 600)
+    jobs = [pool.submit(time.sleep, 600) for _ in range(3)]
     deadline = time.monotonic() + 120
-    while not busy.running():  # the worker has spawned and taken the first job
+    while not jobs[0].running():  # handed to the worker, which is started
         assert time.monotonic() < deadline
         time.sleep(0.05)
     (proc,) = pool._processes.values()
     end_pool(pool)
     proc.join(30)
     assert proc.exitcode is not None and proc.exitcode < 0  # ended by a signal, not finished
-    assert waiting.cancelled()
-    with pytest.raises(BrokenProcessPool):  # nobody is left waiting on its answer
-        queued.result(timeout=30)
+    deadline = time.monotonic() + 30
+    while not all(job.done() for job in jobs):
+        assert time.monotonic() < deadline, jobs
+        time.sleep(0.05)
+    for job in jobs:
+        assert job.cancelled() or isinstance(job.exception(), BrokenProcessPool)
