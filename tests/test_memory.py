@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import platform
 import subprocess
 import sys
@@ -34,8 +35,12 @@ print(json.dumps({"held": held, "grown_mb": rss_mb() - before - len(live)}))
 
 
 def _burst(mode: str) -> dict[str, float]:
+    # glibc's defaults: none of its malloc settings from the environment (any of them turns the
+    # threshold's rise off; a Dask nanny, for one, sets MALLOC_TRIM_THRESHOLD_ in its process).
+    env = {k: v for k, v in os.environ.items()
+           if not k.startswith("MALLOC_") and k != "GLIBC_TUNABLES"}  # fmt: skip
     out = subprocess.run(
-        [sys.executable, "-c", _BURST, mode], capture_output=True, text=True, check=True
+        [sys.executable, "-c", _BURST, mode], capture_output=True, text=True, check=True, env=env
     )
     return dict(json.loads(out.stdout))
 

@@ -3,6 +3,7 @@ candidates in two shares, and the search ends with the very knowledge base the l
 finds for the same seed."""
 
 import dataclasses
+import os
 
 import pytest
 
@@ -13,12 +14,19 @@ pytestmark = pytest.mark.slow
 
 @pytest.fixture(scope="module")
 def cluster():
+    """Its nannies set their workers' environment in this process's (os.environ.update: glibc's
+    MALLOC_TRIM_THRESHOLD_, which every later child would inherit); it is put back after."""
     distributed = pytest.importorskip("distributed")
-    with distributed.LocalCluster(
-        n_workers=2, processes=True, threads_per_worker=1, dashboard_address=None,
-        scheduler_port=0,
-    ) as c:  # fmt: skip
-        yield c
+    environment = dict(os.environ)
+    try:
+        with distributed.LocalCluster(
+            n_workers=2, processes=True, threads_per_worker=1, dashboard_address=None,
+            scheduler_port=0,
+        ) as c:  # fmt: skip
+            yield c
+    finally:
+        os.environ.clear()
+        os.environ.update(environment)
 
 
 def test_the_dask_path_gives_the_local_result(cluster, tmp_path, capsys):
