@@ -17,11 +17,12 @@ run: $(VENV)/.installed
 # Two passes: the tests not marked serial spread over TEST_WORKERS processes (pytest-xdist),
 # then the serial ones (they measure time on a real server) alone. pytest exits 5 when it
 # collects no test: that is a failure of the suite, reported as such.
-# Both passes run whatever the first gave; the target fails if either did.
+# Both passes run whatever the first gave; the target fails if either did. Each prints its 15
+# slowest phases (the suite's time is watched: README).
 TEST_WORKERS ?= 2
 test: $(VENV)/.installed
-	@rc=0; $(PY) -m pytest -n $(TEST_WORKERS) --dist worksteal -m "not serial" || rc=$$?; \
-	$(PY) -m pytest -m serial || rc=$$?; exit $$rc
+	@rc=0; $(PY) -m pytest -n $(TEST_WORKERS) --dist worksteal -m "not serial" --durations=15 || rc=$$?; \
+	$(PY) -m pytest -m serial --durations=15 || rc=$$?; exit $$rc
 
 # The everyday subset: everything not marked slow (browsers, servers in processes, the
 # live sockets' timers, Docker, the fuzzer), stopping at the first failure. Not what CI runs.
