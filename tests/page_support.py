@@ -30,6 +30,10 @@ LAUNCH_ARGS = [
     "--disable-sync",
 ]
 LOCAL_HOSTS = {"127.0.0.1", "localhost"}
+API_TIMEOUT_S = 60.0
+"""For a test's own requests beside the browser: a check or a run-log file is built in a worker
+at nice 19, which a busy machine (the suite's other pass, Chromium) can starve for longer than
+httpx's default 5 s. These tests check what is answered, not how fast."""
 
 
 def free_port() -> int:

@@ -26,7 +26,15 @@ from urllib.parse import urljoin
 
 import httpx
 import pytest
-from page_support import CHROMIUM, browser_page, open_lab, quiet_view, serving, view_frame
+from page_support import (
+    API_TIMEOUT_S,
+    CHROMIUM,
+    browser_page,
+    open_lab,
+    quiet_view,
+    serving,
+    view_frame,
+)
 
 from app.cli import flag_of
 from app.labels import METRIC_ROWS
@@ -140,7 +148,7 @@ def test_the_3d_view_shows_the_session_and_frames_the_chase(
 ) -> None:
     page, log, base = lab
     _base, app = server
-    if not httpx.get(base + "/api/page").json()["viewer"]:
+    if not httpx.get(base + "/api/page", timeout=API_TIMEOUT_S).json()["viewer"]:
         pytest.skip("this server has no 3D view (viser not installed)")
     frame = view_frame(page)
     assert f"/viser/{js(page, 'window.__lab.session.id')}/" in frame.url
@@ -251,9 +259,13 @@ def test_an_applied_gain_reaches_the_session_and_its_plot(lab: tuple[Any, Any, s
     page.click("#apply")
     page.wait_for_function("() => window.__lab.lastFrame.gains.kp_l === 0.77")
     page.wait_for_function("() => window.__lab.charts.gains.data[4].includes(0.77)")
-    session = httpx.get(f"{base}/api/sessions/{sid}").json()
+    session = httpx.get(f"{base}/api/sessions/{sid}", timeout=API_TIMEOUT_S).json()
     assert session["kb"]["sha256"]  # a draft is in force
-    rows = httpx.get(f"{base}/api/sessions/{sid}/log.csv").text.strip().splitlines()
+    rows = (
+        httpx.get(f"{base}/api/sessions/{sid}/log.csv", timeout=API_TIMEOUT_S)
+        .text.strip()
+        .splitlines()
+    )
     header = rows[0].split(",")
     assert float(rows[-1].split(",")[header.index("kp_l")]) == 0.77
     assert log.errors == []
@@ -270,7 +282,7 @@ def test_an_invalid_value_shows_the_servers_message_at_its_field(
     shown = page.locator(f'.problem[data-for="{path}"]')
     shown.wait_for()
     sid = js(page, "window.__lab.session.id")
-    r = httpx.put(f"{base}/api/sessions/{sid}/kb", json=draft)
+    r = httpx.put(f"{base}/api/sessions/{sid}/kb", json=draft, timeout=API_TIMEOUT_S)
     assert r.status_code == 422
     want = [p for p in r.json()["problems"] if p.startswith(path + ": ")]
     assert want and shown.inner_text() == want[0]
@@ -320,12 +332,15 @@ def test_a_stale_save_shows_the_conflict_and_keeps_both(lab: tuple[Any, Any, str
     page.click("#kb-load")
     page.wait_for_function("() => window.__lab.editor.etag !== null")
     # Someone else saves a new version in between.
-    current = httpx.get(f"{base}/api/kbs/default")
+    current = httpx.get(f"{base}/api/kbs/default", timeout=API_TIMEOUT_S)
     theirs = current.json()
     before = theirs["rules"][2][2]["angular"]["kp"]
     theirs["rules"][2][2]["angular"]["kp"] = 0.65
     r = httpx.put(
-        f"{base}/api/kbs/default", json=theirs, headers={"If-Match": current.headers["ETag"]}
+        f"{base}/api/kbs/default",
+        json=theirs,
+        headers={"If-Match": current.headers["ETag"]},
+        timeout=API_TIMEOUT_S,
     )
     assert r.status_code == 200, r.text
     path = "rules[0][0].linear.kd"
@@ -346,14 +361,16 @@ def test_a_stale_save_shows_the_conflict_and_keeps_both(lab: tuple[Any, Any, str
         for b in ("conflict-reload", "conflict-keep", "conflict-copy")
     ]
     assert labels == ["Load theirs", "Keep mine", "Save mine as new"]
-    stored = httpx.get(f"{base}/api/kbs/default").json()
+    stored = httpx.get(f"{base}/api/kbs/default", timeout=API_TIMEOUT_S).json()
     assert stored["version"] == r.json()["version"]
     assert stored["rules"][2][2]["angular"]["kp"] == 0.65  # theirs kept
     assert stored["rules"][0][0]["linear"]["kd"] == 0.05
     assert js(page, "window.__lab.editor.draft.rules[0][0].linear.kd") == 0.06  # mine kept
     page.click("#conflict-copy")
     page.wait_for_function("() => window.__lab.editor.kbId !== 'default'")
-    mine = httpx.get(f"{base}/api/kbs/{js(page, 'window.__lab.editor.kbId')}").json()
+    mine = httpx.get(
+        f"{base}/api/kbs/{js(page, 'window.__lab.editor.kbId')}", timeout=API_TIMEOUT_S
+    ).json()
     assert mine["rules"][0][0]["linear"]["kd"] == 0.06
     assert log.errors == []
 
@@ -481,7 +498,7 @@ def test_a_tuning_job_from_the_page_ends_with_its_result_as_the_draft(
         js(page, "document.getElementById('tune-status').classList.contains('error')") is False
     ), page.inner_text("#tune-status")
     job = js(page, "window.__tune.job.id")
-    result = httpx.get(f"{base}/api/tune/{job}").json()
+    result = httpx.get(f"{base}/api/tune/{job}", timeout=API_TIMEOUT_S).json()
     assert result["state"] == "done" and result["evaluations"] == 6
     tuned = result["result"]["document"]
     draft = js(page, "window.__lab.editor.draft")
@@ -491,13 +508,16 @@ def test_a_tuning_job_from_the_page_ends_with_its_result_as_the_draft(
     page.wait_for_function("() => document.querySelectorAll('#tune-report img').length > 0")
     assert js(page, "document.querySelectorAll('#tune-report table').length") > 0
     src = js(page, "document.querySelector('#tune-report img').getAttribute('src')")
-    assert httpx.get(f"{base}/{src}").headers["content-type"] == "image/png"
+    assert httpx.get(f"{base}/{src}", timeout=API_TIMEOUT_S).headers["content-type"] == "image/png"
     summary = js(
         page, "document.querySelector('#tune-summary td[data-field=evaluations]').textContent"
     )
     assert summary == "6"
     # Not stored by tuning: the library still has the version it started from.
-    assert httpx.get(f"{base}/api/kbs/default").json()["rules"] != tuned["rules"]
+    assert (
+        httpx.get(f"{base}/api/kbs/default", timeout=API_TIMEOUT_S).json()["rules"]
+        != tuned["rules"]
+    )
     assert log.errors == []
 
 
@@ -514,10 +534,10 @@ def test_versions_compare_and_restore(lab: tuple[Any, Any, str]) -> None:
     diff = page.locator("#version-diff")
     diff.get_by_text("1 change(s)").wait_for()
     assert "cell 3,3" in diff.inner_text() and "angular.kp" in diff.inner_text()
-    v1 = httpx.get(f"{base}/api/kbs/default/versions/1").json()["document"]
+    v1 = httpx.get(f"{base}/api/kbs/default/versions/1", timeout=API_TIMEOUT_S).json()["document"]
     page.click("#version-restore")
     page.wait_for_function("() => window.__lab.editor.version === 3")
-    now = httpx.get(f"{base}/api/kbs/default").json()
+    now = httpx.get(f"{base}/api/kbs/default", timeout=API_TIMEOUT_S).json()
     assert now["rules"] == v1["rules"]
     assert js(page, "window.__lab.editor.draft.rules") == v1["rules"]
     assert log.errors == []
@@ -568,7 +588,7 @@ def test_rows_and_columns_added_and_removed_apply_cleanly(lab: tuple[Any, Any, s
         "() => document.getElementById('kb-status').textContent.startsWith('Applied')"
     )
     sid = js(page, "window.__lab.session.id")
-    first = httpx.get(f"{base}/api/sessions/{sid}").json()["kb"]["sha256"]
+    first = httpx.get(f"{base}/api/sessions/{sid}", timeout=API_TIMEOUT_S).json()["kb"]["sha256"]
     assert first
     page.get_by_label("remove row 2").click()
     page.get_by_label("remove column 1").click()

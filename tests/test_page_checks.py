@@ -11,7 +11,7 @@ from typing import Any
 
 import httpx
 import pytest
-from page_support import CHROMIUM, browser_page, open_lab, quiet_view, served_app
+from page_support import API_TIMEOUT_S, CHROMIUM, browser_page, open_lab, quiet_view, served_app
 
 import kb
 
@@ -65,13 +65,13 @@ def test_the_draft_is_checked_as_it_changes(lab: tuple[Any, Any, str]) -> None:
     # The same words as the route's for the same draft and the page's options.
     draft = page.evaluate("window.__lab.editor.draft")
     query = page.evaluate("window.__lab.checks.query()")
-    api = httpx.post(f"{base}/api/kbs/check?{query}", json=draft).json()
+    api = httpx.post(f"{base}/api/kbs/check?{query}", json=draft, timeout=API_TIMEOUT_S).json()
     [api_bad] = [f for f in api["findings"] if f["severity"] == "error"]
     assert bad["message"] == api_bad["message"] and "|z| = " in bad["message"]
     assert page.evaluate(
         "document.querySelector('#grid td[data-cell=\"1,2\"]').classList.contains('check-error')"
     )
-    stored = httpx.get(f"{base}/api/kbs/default").json()
+    stored = httpx.get(f"{base}/api/kbs/default", timeout=API_TIMEOUT_S).json()
     assert stored["rules"][1][2]["angular"]["kp"] == 0.6  # nothing was saved
 
     page.fill(KP, "0.6")

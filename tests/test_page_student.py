@@ -15,7 +15,7 @@ from typing import Any
 
 import httpx
 import pytest
-from page_support import CHROMIUM, browser_page, open_lab, quiet_view, served_app
+from page_support import API_TIMEOUT_S, CHROMIUM, browser_page, open_lab, quiet_view, served_app
 
 pytestmark = [
     pytest.mark.slow,
@@ -86,9 +86,9 @@ def test_a_students_page_and_the_token_and_save_they_meet(
         "() => document.getElementById('kb-status').textContent.startsWith('Applied')"
     )
     sid = js(page, "window.__lab.session.id")
-    assert httpx.get(f"{base}/api/sessions/{sid}").json()["kb"]["sha256"]
+    assert httpx.get(f"{base}/api/sessions/{sid}", timeout=API_TIMEOUT_S).json()["kb"]["sha256"]
     assert box.is_hidden()
-    stored = httpx.get(f"{base}/api/kbs/default").json()
+    stored = httpx.get(f"{base}/api/kbs/default", timeout=API_TIMEOUT_S).json()
     assert stored["version"] == 1 and stored["rules"][0][0]["linear"]["kp"] != 0.33
 
     # The right token: the tab is the instructor's; the panel lists the live sessions.
@@ -101,5 +101,5 @@ def test_a_students_page_and_the_token_and_save_they_meet(
     page.wait_for_function(
         "() => document.getElementById('kb-status').textContent.startsWith('Saved')"
     )
-    assert httpx.get(f"{base}/api/kbs/default").json()["version"] == 2
+    assert httpx.get(f"{base}/api/kbs/default", timeout=API_TIMEOUT_S).json()["version"] == 2
     assert log.errors == []

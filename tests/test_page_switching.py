@@ -14,7 +14,7 @@ from typing import Any
 
 import httpx
 import pytest
-from page_support import CHROMIUM, browser_page, open_lab, quiet_view, served_app
+from page_support import API_TIMEOUT_S, CHROMIUM, browser_page, open_lab, quiet_view, served_app
 
 from app.options import RunOptions
 from sim import params as P
@@ -68,7 +68,7 @@ def test_a_switching_mode_and_its_numbers_reach_the_session(lab: tuple[Any, Any,
     page.fill("#gain-filter-tau", "0.7")
     page.dispatch_event("#gain-filter-tau", "change")
     page.wait_for_function("() => window.__lab.session.settings.gain_filter_tau_s === 0.7")
-    settings = httpx.get(f"{base}/api/sessions/{sid}").json()["settings"]
+    settings = httpx.get(f"{base}/api/sessions/{sid}", timeout=API_TIMEOUT_S).json()["settings"]
     got = (settings["smoothing"], settings["rate_limit_linear"], settings["gain_filter_tau_s"])
     assert got == ("rate", 0.3, 0.7)
     # A value the server refuses is said, and the session keeps its own.
@@ -77,8 +77,8 @@ def test_a_switching_mode_and_its_numbers_reach_the_session(lab: tuple[Any, Any,
     page.wait_for_function(
         "() => document.getElementById('bar-message').textContent.includes('rate_limit_angular')"
     )
-    assert httpx.get(f"{base}/api/sessions/{sid}").json()["settings"]["rate_limit_angular"] == (
-        P.RATE_LIMIT_ANGULAR.default)  # fmt: skip
+    kept = httpx.get(f"{base}/api/sessions/{sid}", timeout=API_TIMEOUT_S).json()["settings"]
+    assert kept["rate_limit_angular"] == P.RATE_LIMIT_ANGULAR.default
     assert log.errors == []
 
 
@@ -112,7 +112,7 @@ def test_a_late_event_and_a_field_being_typed_keep_the_newer_settings(
     assert page.input_value("#gain-filter-tau") == "0.9"
     page.dispatch_event("#gain-filter-tau", "change")
     page.wait_for_function("() => window.__lab.session.settings.gain_filter_tau_s === 0.9")
-    settings = httpx.get(f"{base}/api/sessions/{sid}").json()["settings"]
+    settings = httpx.get(f"{base}/api/sessions/{sid}", timeout=API_TIMEOUT_S).json()["settings"]
     assert (settings["window_s"], settings["gain_filter_tau_s"]) == (2.5, 0.9)
     assert log.errors == []
 
@@ -158,7 +158,7 @@ def test_compare_with_every_controller_shows_the_related_works_rows(
         "[...document.querySelectorAll('#metrics tr[data-controller]')]"
         ".map(r => r.dataset.controller)"
     )
-    expected = httpx.get(f"{base}/api/meta").json()["controllers"]
+    expected = httpx.get(f"{base}/api/meta", timeout=API_TIMEOUT_S).json()["controllers"]
     assert names == expected and "pure-pursuit" in names and "fuzzy-pid" in names
     body = page.evaluate("window.__lab.compare.request")
     assert body["controllers"] == expected
