@@ -5,8 +5,6 @@
 // import/export, the server's 422 problems at their fields, the cell in force lit.
 import { call, download, el, fmt, splitProblem } from "./api.js";
 
-const GAINS = ["kp", "ki", "kd"];
-const CHANNELS = ["angular", "linear"];
 const READ_ONLY = ["id", "version", "is_default", "created_at", "updated_at"];
 const $ = (id) => document.getElementById(id);
 
@@ -151,10 +149,13 @@ export class Editor {
     name.addEventListener("input", () => { c.name = name.value; });
     const td = el("td", { "data-cell": `${i},${j}` }, name);
     if (inferred.size) td.append(el("span", { class: "badge", text: "inferred", title: `inferred: ${[...inferred].join(", ")}` }));
-    const gains = el("div", { class: "gains" }, el("span", {}), ...GAINS.map((g) => el("span", { text: g })));
-    for (const ch of CHANNELS) {
-      gains.append(el("span", { text: ch === "angular" ? "ang" : "lin", title: ch }));
-      for (const g of GAINS) {
+    // The gains of a rule as GET /api/meta orders them ([channel, term]): a row per channel.
+    const paths = this.lab.meta.gain_paths;
+    const terms = [...new Set(paths.map(([, g]) => g))];
+    const gains = el("div", { class: "gains" }, el("span", {}), ...terms.map((g) => el("span", { text: g })));
+    for (const ch of new Set(paths.map(([channel]) => channel))) {
+      gains.append(el("span", { text: ch.slice(0, 3), title: ch }));
+      for (const [, g] of paths.filter(([channel]) => channel === ch)) {
         const path = `${where}.${ch}.${g}`;
         const input = el("input", { type: "number", step: "0.01", value: c[ch][g], "data-path": path,
           "aria-label": `rule ${c.name} ${ch} ${g}`, class: inferred.has(`${ch}.${g}`) ? "inferred" : null,
@@ -319,7 +320,7 @@ export class Editor {
     if (!r.ok) { this.status(r.problems.join("; "), true); return; }
     const theirs = r.data;
     this.theirs = theirs;
-    const rows = diffRows(theirs, this.draft);
+    const rows = diffRows(theirs, this.draft, this.lab.meta.gain_paths);
     const table = el("table", { class: "metrics conflict-diff", "aria-label": "Theirs against mine" },
       el("tr", {}, el("th", { scope: "col", text: "where" }),
         el("th", { scope: "col", class: "theirs", text: `theirs (version ${theirs.version}, saved meanwhile)` }),
@@ -368,7 +369,7 @@ export class Editor {
     const r = await call("GET", `/api/kbs/${encodeURIComponent(this.kbId)}/versions/${n}`);
     if (!r.ok) { this.status(r.problems.join("; "), true); return; }
     const doc = r.data.document;
-    const changes = doc ? diffDocs(doc, this.draft) : ["that version is a deletion"];
+    const changes = doc ? diffDocs(doc, this.draft, this.lab.meta.gain_paths) : ["that version is a deletion"];
     $("version-diff").replaceChildren(el("p", { text: `Version ${n} against the draft: ${changes.length} change(s)` }),
       el("ul", {}, ...changes.map((c) => el("li", { text: c }))));
   }
@@ -440,8 +441,9 @@ export class Editor {
   }
 }
 
-/** What differs between two documents, row by row: {where, a, b} with a's and b's values. */
-export function diffRows(a, b) {
+/** What differs between two documents, row by row: {where, a, b} with a's and b's values;
+ * paths: the gains of a rule as [channel, term] (GET /api/meta, gain_paths). */
+export function diffRows(a, b, paths) {
   const out = [];
   for (const k of ["name", "distance_thresholds_m", "distance_boundaries", "angle_thresholds_deg", "angle_boundaries"]) {
     if (JSON.stringify(a[k]) !== JSON.stringify(b[k])) out.push({ where: k, a: JSON.stringify(a[k]), b: JSON.stringify(b[k]) });
@@ -453,7 +455,7 @@ export function diffRows(a, b) {
       const ca = a.rules[i]?.[j], cb = b.rules[i]?.[j];
       if (!ca || !cb) { out.push({ where: `cell ${i + 1},${j + 1}`, a: ca ? "present" : "absent", b: cb ? "present" : "absent" }); continue; }
       if (ca.name !== cb.name) out.push({ where: `cell ${i + 1},${j + 1} name`, a: ca.name, b: cb.name });
-      for (const ch of CHANNELS) for (const g of GAINS) {
+      for (const [ch, g] of paths) {
         if (ca[ch][g] !== cb[ch][g]) out.push({ where: `cell ${i + 1},${j + 1} (${ca.name}) ${ch}.${g}`, a: String(ca[ch][g]), b: String(cb[ch][g]) });
       }
     }
@@ -462,6 +464,6 @@ export function diffRows(a, b) {
 }
 
 /** The same, as "cell 3,3 (far-behind) angular.kp: 0.65 -> 0.6" lines (a's value first). */
-export function diffDocs(a, b) {
-  return diffRows(a, b).map((d) => `${d.where}: ${d.a} -> ${d.b}`);
+export function diffDocs(a, b, paths) {
+  return diffRows(a, b, paths).map((d) => `${d.where}: ${d.a} -> ${d.b}`);
 }

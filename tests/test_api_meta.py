@@ -82,3 +82,15 @@ def test_option_bounds_are_those_the_run_options_enforce(meta: dict[str, Any]) -
     with pytest.raises(ValidationError):
         RunOptions(distance_band_m=band["maximum"] * 1.001)
     assert "rear" in meta["scenarios"] and "expert-smooth" in meta["controllers"]
+
+
+def test_gain_paths_are_a_rules_gain_fields_in_the_gain_names_order(meta: dict[str, Any]) -> None:
+    """The editor's grid and its diff walk these: every gain field of a stored rule (the
+    document's models), named as the six gain names say (kp_a: angular.kp)."""
+    from kb.document import Gains, Rule
+
+    channels = [k for k, f in Rule.model_fields.items() if f.annotation is Gains]
+    fields = {(ch, term) for ch in channels for term in Gains.model_fields}
+    assert {tuple(p) for p in meta["gain_paths"]} == fields
+    short = {"angular": "a", "linear": "l"}
+    assert [f"{term}_{short[ch]}" for ch, term in meta["gain_paths"]] == meta["gain_names"]

@@ -196,6 +196,20 @@ def test_the_3d_view_shows_the_session_and_frames_the_chase(
     page.wait_for_function("() => window.__lab.session.settings.real_time_factor === 1")
 
 
+def test_a_cells_fields_are_a_rules_gains_in_the_order_the_meta_serves(
+    lab: tuple[Any, Any, str],
+) -> None:
+    page, log, base = lab
+    meta = httpx.get(f"{base}/api/meta", timeout=API_TIMEOUT_S).json()
+    paths = js(
+        page,
+        """[...document.querySelectorAll('#grid td[data-cell="0,0"] input[type=number]')]
+        .map(i => i.dataset.path)""",
+    )
+    assert paths == [f"rules[0][0].{ch}.{term}" for ch, term in meta["gain_paths"]]
+    assert log.errors == []
+
+
 def test_nothing_is_clipped_from_1024x768_up_and_tab_walks_the_editor(
     lab: tuple[Any, Any, str],
 ) -> None:

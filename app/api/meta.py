@@ -13,7 +13,7 @@ from app.options import RunOptions
 from app.sweep import CHECKS, DEFAULT_SCALES, DEFAULT_SPEEDS
 from app.version import PROJECT_VERSION
 from sim.controllers import CONTROLLER_NAMES
-from sim.expert import GAIN_NAMES
+from sim.expert import GAIN_NAMES, GAIN_PATHS
 from sim.families import FAMILIES
 from sim.target import BUILTIN, FAMILY_PREFIX
 
@@ -46,6 +46,7 @@ def meta_document() -> dict[str, Any]:
     return {
         "version": PROJECT_VERSION,
         "gain_names": list(GAIN_NAMES),
+        "gain_paths": [list(path) for path in GAIN_PATHS],  # [channel, term] of a rule, same order
         "controllers": list(CONTROLLER_NAMES),
         "scenarios": list(BUILTIN),
         "families": [FAMILY_PREFIX + name for name in FAMILIES],
