@@ -43,6 +43,13 @@ def is_instructor(settings: Settings, authorization: str | None) -> bool:
     return token_matches(settings.instructor_token.get_secret_value(), credentials.strip())
 
 
+def exempt_from_shares(settings: Settings, authorization: str | None) -> bool:
+    """Whether a request is free of the clients' shares (quotas, rates, the request pace):
+    it carries the instructor's token, and one is configured (in open mode everyone would be
+    the instructor, so nobody is exempt)."""
+    return settings.instructor_token is not None and is_instructor(settings, authorization)
+
+
 def require_instructor(request: Request) -> None:
     """A dependency of every write to the shared library and of the instructors' lists.
 

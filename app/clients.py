@@ -31,7 +31,7 @@ from typing import Any
 
 from fastapi import Request
 
-from app.access import is_instructor
+from app.access import exempt_from_shares
 from app.errors import ApiError
 from app.settings import Settings
 
@@ -324,9 +324,7 @@ class Holdings:
 
 def _exempt(request: Request) -> bool:
     settings: Settings = request.app.state.settings
-    return settings.instructor_token is not None and is_instructor(
-        settings, request.headers.get("authorization")
-    )
+    return exempt_from_shares(settings, request.headers.get("authorization"))
 
 
 def _quota(name: str) -> Callable[[Request], AsyncIterator[Claim]]:

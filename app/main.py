@@ -15,7 +15,7 @@ from anyio import CapacityLimiter, to_thread
 from fastapi import APIRouter, FastAPI
 from pydantic import BaseModel
 
-from app.access import announce_mode, is_instructor
+from app.access import announce_mode, exempt_from_shares
 from app.api import compare, exercises, health, kb_check, kbs, meta, sessions, tune, whoami
 from app.api.kb_check import CheckWorkers
 from app.clients import ClientIdentity, ClientIds, Holdings, announce_ids
@@ -131,11 +131,9 @@ def _install_guards(app: FastAPI, settings: Settings) -> None:
     hosts = default_allowed_hosts(settings.host, settings.allowed_hosts)
     build = app.build_middleware_stack
 
-    def exempt(scope: Any) -> bool:  # the instructor's token, when one is configured
-        if settings.instructor_token is None:
-            return False
+    def exempt(scope: Any) -> bool:
         sent = next((v for k, v in scope.get("headers", []) if k == b"authorization"), b"")
-        return is_instructor(settings, bytes(sent).decode("latin-1"))
+        return exempt_from_shares(settings, bytes(sent).decode("latin-1"))
 
     pacing = app.state.pacing = RequestPacing(
         None, client_rate_per_s=settings.client_requests_per_s,

@@ -20,7 +20,7 @@ from typing import Any
 
 from fastapi import Depends, Request
 
-from app.access import is_instructor
+from app.access import exempt_from_shares
 from app.clients import client_address, client_of
 from app.errors import ApiError, Problem
 from app.settings import Settings
@@ -110,9 +110,7 @@ def rate_limited(
 
     def check(request: Request) -> None:
         settings: Settings = request.app.state.settings
-        if settings.instructor_token is not None and is_instructor(
-            settings, request.headers.get("authorization")
-        ):
+        if exempt_from_shares(settings, request.headers.get("authorization")):
             return
         if per_client is not None:
             client = client_of(request)
